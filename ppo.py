@@ -1,0 +1,695 @@
+"""Single-file PPO for ManiSkill3 state-based tasks, on GPU (physx_cuda) or CPU (physx_cpu) simulation.
+
+    python ppo.py --env-id PickCube-v1            # train
+    python ppo.py --evaluate --checkpoint runs/<run>/final_ckpt.pt
+    python ppo.py --help                          # every flag, documented
+
+CleanRL-style: Args, Agent, environments, rollout, GAE, PPO update, evaluation, checkpoints, main -- top to bottom.
+"""
+
+from __future__ import annotations
+
+import difflib
+import functools
+import json
+import os
+import random
+import sys
+import time
+from collections import defaultdict
+from dataclasses import asdict, dataclass
+from pathlib import Path
+from typing import Literal, Optional
+
+import gymnasium as gym
+import numpy as np
+import torch
+import torch.nn as nn
+from torch.distributions.normal import Normal
+
+
+@dataclass
+class Args:
+    exp_name: Optional[str] = None
+    """name of this experiment (default: the script's file name)"""
+    seed: int = 1
+    """seed of the experiment: torch, numpy, python and the environments"""
+    torch_deterministic: bool = True
+    """sets `torch.backends.cudnn.deterministic`"""
+    cuda: bool = True
+    """use CUDA for the networks (and GPU simulation with --sim-backend auto) when it is available"""
+    track: bool = False
+    """log to Weights and Biases as well (needs `pip install wandb`)"""
+    wandb_project_name: str = "ManiSkill"
+    """the wandb project name"""
+    wandb_entity: Optional[str] = None
+    """the wandb entity (team)"""
+    capture_video: bool = True
+    """record evaluation episodes to runs/{run_name}/videos (CPU simulation renders with lavapipe: slow)"""
+    save_model: bool = True
+    """save a checkpoint at every evaluation and at the end, in runs/{run_name}"""
+    evaluate: bool = False
+    """only evaluate the policy of --checkpoint, print the metrics and write them as JSON beside it"""
+    checkpoint: Optional[str] = None
+    """path to a checkpoint (.pt) to start training or evaluation from"""
+
+    env_id: str = "PickCube-v1"
+    """the ManiSkill task id"""
+    sim_backend: Literal["auto", "gpu", "cpu"] = "auto"
+    """simulation backend: auto picks gpu when CUDA is available, else cpu"""
+    total_timesteps: int = 10_000_000
+    """total environment steps to train for"""
+    learning_rate: float = 3e-4
+    """the learning rate of the optimizer"""
+    num_envs: Optional[int] = None
+    """parallel training envs (default: 512 on GPU; on CPU, one process each: 4 per core, capped by memory and 64)"""
+    num_eval_envs: int = 8
+    """parallel evaluation envs"""
+    partial_reset: bool = True
+    """reset each training env when its episode ends (terminates or truncates); otherwise only at truncation"""
+    eval_partial_reset: bool = False
+    """same for the eval envs; off, so that every eval episode runs its full horizon"""
+    num_steps: int = 50
+    """steps per env per rollout"""
+    num_eval_steps: int = 50
+    """steps per env per evaluation; at least the task's max episode steps, or no episode finishes"""
+    reconfiguration_freq: Optional[int] = None
+    """how often (in resets) the training envs rebuild their scenes; None: the task's default"""
+    eval_reconfiguration_freq: Optional[int] = 1
+    """how often (in resets) the eval envs rebuild their scenes; 1 gives fresh object assets every evaluation"""
+    control_mode: Optional[str] = "pd_joint_delta_pos"
+    """the robot's control mode; None: the task's default"""
+    anneal_lr: bool = False
+    """anneal the learning rate linearly to 0 over the run"""
+    gamma: float = 0.8
+    """the discount factor"""
+    gae_lambda: float = 0.9
+    """the lambda of generalised advantage estimation"""
+    num_minibatches: Optional[int] = None
+    """minibatches per epoch (default: 32 on GPU, 8 on CPU)"""
+    update_epochs: Optional[int] = None
+    """passes over the batch per update (default: 4 on GPU, 8 on CPU)"""
+    norm_adv: bool = True
+    """normalise advantages per minibatch"""
+    clip_coef: float = 0.2
+    """the surrogate clipping coefficient"""
+    clip_vloss: bool = False
+    """clip the value loss as in the PPO paper's implementation"""
+    ent_coef: float = 0.0
+    """coefficient of the entropy bonus"""
+    vf_coef: float = 0.5
+    """coefficient of the value loss"""
+    max_grad_norm: float = 0.5
+    """the maximum norm of the gradients"""
+    target_kl: Optional[float] = 0.1
+    """stop the update early once the approximate KL passes this; None: never"""
+    reward_scale: float = 1.0
+    """multiply rewards by this before learning"""
+    eval_freq: int = 25
+    """evaluate (and checkpoint) at iteration 1, then every eval_freq iterations, and after the last"""
+    save_train_video_freq: Optional[int] = None
+    """record training episodes every this many iterations; None: never"""
+    finite_horizon_gae: bool = False
+    """use the finite-horizon GAE of the GAE paper's eq. 16, normalised by the sum of the lambda powers"""
+    bootstrap_at_done: Literal["always", "truncated"] = "always"
+    """bootstrap with V(final observation) at every episode end (upstream's choice), or only at truncations"""
+
+    # filled in by resolve_args
+    batch_size: int = 0
+    """(computed) num_envs * num_steps"""
+    minibatch_size: int = 0
+    """(computed) batch_size // num_minibatches"""
+    num_iterations: int = 0
+    """(computed) total_timesteps // batch_size"""
+
+
+GPU_DEFAULTS = dict(num_envs=512, num_minibatches=32, update_epochs=4)
+CPU_DEFAULTS = dict(num_minibatches=8, update_epochs=8)  # num_envs: cpu_default_num_envs()
+CPU_ENV_MEMORY_GB = 0.55  # resident memory of one ManiSkill CPU env process
+
+
+def fail(message: str):
+    """Stop with a one-line error for a user mistake: no traceback."""
+    sys.exit(f"error: {message}")
+
+
+def cpu_default_num_envs(num_eval_envs: int) -> int:
+    """4 env processes per core (the sim waits on IPC), leaving room in memory for the eval envs and the trainer."""
+    cores = len(os.sched_getaffinity(0))
+    memory_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
+    by_memory = int(0.6 * memory_gb / CPU_ENV_MEMORY_GB) - num_eval_envs
+    return max(1, min(4 * cores, by_memory, 64))
+
+
+def resolve_args(args: Args, cuda_available: bool) -> tuple[Args, str]:
+    """Pick the backend, fill the backend's defaults, derive the batch sizes and reject bad flags before any env exists."""
+    if args.sim_backend == "gpu" and not cuda_available:
+        fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
+    backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
+    defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_default_num_envs(args.num_eval_envs))
+    preset = [f"{k}={v}" for k, v in defaults.items() if getattr(args, k) is None]
+    for k, v in defaults.items():
+        if getattr(args, k) is None:
+            setattr(args, k, v)
+    for name in ("num_envs", "num_eval_envs", "num_steps", "num_eval_steps", "num_minibatches", "update_epochs", "eval_freq"):
+        if getattr(args, name) < 1:
+            fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.evaluate and args.checkpoint is None:
+        fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
+    args.batch_size = args.num_envs * args.num_steps
+    if not args.evaluate and args.total_timesteps < args.batch_size:
+        fail(f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = {args.batch_size}); "
+             f"raise it or lower --num-envs/--num-steps")
+    if args.batch_size % args.num_minibatches:
+        fail(f"batch size {args.batch_size} (num_envs * num_steps) is not divisible by --num-minibatches "
+             f"{args.num_minibatches}; pick a divisor of {args.batch_size}")
+    args.minibatch_size = args.batch_size // args.num_minibatches
+    args.num_iterations = args.total_timesteps // args.batch_size
+    if preset:
+        print(f"{backend.upper()} simulation preset: {', '.join(preset)}")
+    return args, backend
+
+
+def check_env_id(env_id: str):
+    import mani_skill.envs  # noqa: F401  (registers the tasks with gymnasium)
+
+    if env_id not in gym.registry:
+        close = difflib.get_close_matches(env_id, [k for k in gym.registry if "-v" in k], n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else "; see mani_skill.envs for the registered tasks"
+        fail(f"unknown --env-id {env_id!r}{hint}")
+
+
+def check_vulkan():
+    """ManiSkill builds render materials even for state observations, so it needs a Vulkan device SAPIEN accepts."""
+    import sapien
+
+    try:
+        sapien.render.RenderSystem()
+    except RuntimeError as e:
+        fail(f"no Vulkan device that SAPIEN accepts ({e}); install an NVIDIA driver, or on CPU-only machines Mesa >= 23's "
+             "lavapipe (Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`, see README)")
+
+
+# ---------------------------------------------------------------------------------------------------------------- Agent
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def mlp(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
+    return nn.Sequential(
+        layer_init(nn.Linear(in_dim, 256)),
+        nn.Tanh(),
+        layer_init(nn.Linear(256, 256)),
+        nn.Tanh(),
+        layer_init(nn.Linear(256, 256)),
+        nn.Tanh(),
+        layer_init(nn.Linear(256, out_dim), std=out_std),
+    )
+
+
+class Agent(nn.Module):
+    """Separate actor and critic MLPs; a Gaussian policy with a state-independent log-std."""
+
+    def __init__(self, envs):
+        super().__init__()
+        obs_dim = int(np.prod(envs.single_observation_space.shape))
+        act_dim = int(np.prod(envs.single_action_space.shape))
+        self.critic = mlp(obs_dim, 1, out_std=1.0)  # upstream leaves sqrt(2) here; the architecture says 1.0
+        self.actor_mean = mlp(obs_dim, act_dim, out_std=0.01 * np.sqrt(2))
+        self.actor_logstd = nn.Parameter(torch.ones(1, act_dim) * -0.5)
+
+    def get_value(self, x) -> torch.Tensor:
+        return self.critic(x)
+
+    def get_action(self, x, deterministic=False) -> torch.Tensor:
+        action_mean = self.actor_mean(x)
+        if deterministic:
+            return action_mean
+        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean))).sample()
+
+    def get_action_and_value(self, x, action=None):
+        action_mean = self.actor_mean(x)
+        probs = Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+
+
+# --------------------------------------------------------------------------------------------------------- Environments
+def video_trigger(step: int, num_steps: int, every: int) -> bool:
+    """RecordEpisode trigger: record the training rollouts of every `every`-th iteration (picklable for workers)."""
+    return (step // num_steps) % every == 0
+
+
+def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, video_dir=None, video_trigger=None, video_steps=None):
+    import mani_skill.envs  # noqa: F401  (env worker processes register the tasks too)
+    from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
+    if isinstance(env.action_space, gym.spaces.Dict):
+        env = FlattenActionSpaceWrapper(env)
+    if video_dir is not None:
+        env = RecordEpisode(env, output_dir=str(video_dir), save_trajectory=False, save_video_trigger=video_trigger,
+                            max_steps_per_video=video_steps, video_fps=30)
+    return env
+
+
+def make_cpu_worker_env(env_kwargs, ignore_terminations, **kwargs):
+    """One CPUGymWrapper env in its own process; torch must not spawn threads that fight the other workers."""
+    from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
+    torch.set_num_threads(1)
+    env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
+    return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
+
+
+class CPUVectorEnv(gym.vector.VectorWrapper):
+    """An AsyncVectorEnv of CPUGymWrapper envs, seen exactly as ManiSkillVectorEnv is seen on GPU: batched torch tensors,
+    and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask."""
+
+    def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int]):
+        super().__init__(env)
+        self.max_episode_steps = max_episode_steps
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return torch.from_numpy(obs), info
+
+    def step(self, actions):
+        obs, rew, term, trunc, info = self.env.step(actions.cpu().numpy())
+        obs, term, trunc = torch.from_numpy(obs), torch.from_numpy(term), torch.from_numpy(trunc)
+        if "final_info" in info:
+            done = info["_final_info"]
+            final_obs = obs.clone()
+            for i in np.flatnonzero(done):
+                final_obs[i] = torch.from_numpy(info["final_obs"][i])
+            episode = {k: torch.from_numpy(np.asarray(v)) for k, v in info["final_info"]["episode"].items()}
+            info = dict(final_observation=final_obs, final_info=dict(episode=episode), _final_info=torch.from_numpy(done))
+        return obs, torch.from_numpy(np.asarray(rew, dtype=np.float32)), term, trunc, info
+
+
+def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
+    """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs: one
+    process each. Both return torch tensors and ManiSkill's info layout, so the training loop has one code path."""
+    from mani_skill.utils.gym_utils import find_max_episode_steps_value
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
+    env_kwargs = dict(obs_mode="state", render_mode="rgb_array" if video_dir else None,
+                      reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq)
+    if args.control_mode is not None:
+        env_kwargs["control_mode"] = args.control_mode
+    video = {}
+    if video_dir is not None:
+        trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
+                                                         every=args.save_train_video_freq)
+        video = dict(video_trigger=trigger, video_steps=args.num_eval_steps if for_eval else args.num_steps)
+    try:
+        if backend == "gpu" or num_envs == 1:
+            env = make_maniskill_env(args.env_id, num_envs, "physx_cuda" if backend == "gpu" else "physx_cpu",
+                                     env_kwargs, video_dir, **video)
+            max_steps = find_max_episode_steps_value(env)
+            envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
+            envs.max_episode_steps = max_steps
+            return envs
+        fns = [functools.partial(make_cpu_worker_env, env_kwargs, ignore_terminations, env_id=args.env_id,
+                                 video_dir=video_dir / f"env{i}" if video_dir else None, **video)
+               for i in range(num_envs)]
+        async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
+                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0])
+    except AssertionError as e:
+        if "not in supported modes" in str(e):
+            fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
+        raise
+
+
+# -------------------------------------------------------------------------------------------------------------- Rollout
+@dataclass
+class Rollout:
+    """One iteration's experience, (num_steps, num_envs, ...) tensors on the training device."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    rewards: torch.Tensor
+    dones: torch.Tensor  # dones[t] = 1: obs[t] begins a new episode
+    values: torch.Tensor
+    final_values: torch.Tensor  # V(final observation) of the episode that ended at step t, else 0
+
+    @classmethod
+    def empty(cls, num_steps, num_envs, obs_shape, act_shape, device):
+        z = functools.partial(torch.zeros, device=device)
+        return cls(z((num_steps, num_envs) + obs_shape), z((num_steps, num_envs) + act_shape), z(num_steps, num_envs),
+                   z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs))
+
+
+class EpisodeStats:
+    """Sums the episode metrics of finished episodes on the device (no sync per step); `means()` reads them once."""
+
+    def __init__(self):
+        self.sums, self.count = defaultdict(float), 0
+
+    def add(self, infos: dict):
+        if "final_info" not in infos:
+            return
+        done = infos["_final_info"]
+        for k, v in infos["final_info"]["episode"].items():
+            self.sums[k] = self.sums[k] + (v.float() * done).sum()
+        self.count = self.count + done.sum()
+
+    def means(self) -> dict[str, float]:
+        n = int(self.count)
+        return {k: float(v) / n for k, v in self.sums.items()} if n else {}
+
+
+def clip_action(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
+    return torch.clamp(action, low, high)
+
+
+def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
+    """Steps all envs num_steps times with the current policy; returns the state to continue from and episode stats."""
+    stats = EpisodeStats()
+    buf.final_values.zero_()
+    for step in range(args.num_steps):
+        buf.obs[step], buf.dones[step] = next_obs, next_done
+        with torch.no_grad():
+            action, logprob, _, value = agent.get_action_and_value(next_obs)
+        buf.values[step], buf.actions[step], buf.logprobs[step] = value.flatten(), action, logprob
+        next_obs, reward, terminations, truncations, infos = envs.step(clip_action(action, *bounds))
+        next_obs, terminations, truncations = next_obs.to(device), terminations.to(device), truncations.to(device)
+        next_done = (terminations | truncations).float()
+        buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
+        if "final_info" in infos:
+            stats.add(infos)
+            bootstrap = infos["_final_info"].to(device)
+            if args.bootstrap_at_done == "truncated":
+                bootstrap = bootstrap & ~terminations
+            with torch.no_grad():
+                final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
+            buf.final_values[step] = torch.where(bootstrap, final_value, 0.0)
+    return next_obs, next_done, stats
+
+
+# ------------------------------------------------------------------------------------------------------------------ GAE
+def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda, finite_horizon_gae=False):
+    """Advantages and returns, (num_steps, num_envs). dones[t] = 1 when obs[t] begins a new episode; final_values[t] is
+    the bootstrap value of an episode that ended at step t (0 otherwise); next_value/next_done describe the step after."""
+    num_steps = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = torch.zeros_like(next_value)
+    lam_coef_sum = reward_term_sum = value_term_sum = torch.zeros_like(next_value)
+    for t in reversed(range(num_steps)):
+        next_not_done = 1.0 - (next_done if t == num_steps - 1 else dones[t + 1])
+        next_values = next_value if t == num_steps - 1 else values[t + 1]
+        real_next_values = next_not_done * next_values + final_values[t]
+        if finite_horizon_gae:
+            # eq. 16's first line: sum_k lambda^k * (k+1-step return) - V(s_t), divided by sum_k lambda^k
+            lam_coef_sum = 1.0 + gae_lambda * lam_coef_sum * next_not_done
+            reward_term_sum = gae_lambda * gamma * reward_term_sum * next_not_done + lam_coef_sum * rewards[t]
+            value_term_sum = gae_lambda * gamma * value_term_sum * next_not_done + gamma * real_next_values
+            advantages[t] = (reward_term_sum + value_term_sum) / lam_coef_sum - values[t]
+        else:
+            delta = rewards[t] + gamma * real_next_values - values[t]
+            advantages[t] = lastgaelam = delta + gamma * gae_lambda * next_not_done * lastgaelam
+    return advantages, advantages + values
+
+
+# ----------------------------------------------------------------------------------------------------------- PPO update
+def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, args: Args):
+    """The clipped surrogate, the (optionally clipped) value loss and the entropy bonus; returns (loss, stats)."""
+    logratio = newlogprob - oldlogprob
+    ratio = logratio.exp()
+    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    newvalue = newvalue.view(-1)
+    v_loss_unclipped = (newvalue - returns) ** 2
+    if args.clip_vloss:
+        v_clipped = oldvalue + torch.clamp(newvalue - oldvalue, -args.clip_coef, args.clip_coef)
+        v_loss = 0.5 * torch.max(v_loss_unclipped, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * v_loss_unclipped.mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    with torch.no_grad():
+        stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
+                     old_approx_kl=(-logratio).mean(),
+                     approx_kl=((ratio - 1) - logratio).mean(), clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
+    return loss, stats
+
+
+def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> dict[str, float]:
+    """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl."""
+    b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
+    b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
+    b_logprobs, b_values = buf.logprobs.reshape(-1), buf.values.reshape(-1)
+    b_advantages, b_returns = advantages.reshape(-1), returns.reshape(-1)
+    clipfracs, stats = [], {}
+    for _epoch in range(args.update_epochs):
+        perm = torch.randperm(args.batch_size, device=b_obs.device)
+        for start in range(0, args.batch_size, args.minibatch_size):
+            mb = perm[start:start + args.minibatch_size]
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
+            mb_adv = b_advantages[mb]
+            if args.norm_adv:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy, args)
+            clipfracs.append(stats["clipfrac"])
+            if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+                break
+            optimizer.zero_grad()
+            loss.backward()
+            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            optimizer.step()
+        else:
+            continue
+        break
+    y_pred, y_true = b_values, b_returns
+    var_y = y_true.var()
+    out = {k: float(v) for k, v in stats.items()}
+    out["clipfrac"] = float(torch.stack(clipfracs).mean())
+    out["explained_variance"] = float("nan") if var_y == 0 else float(1 - (y_true - y_pred).var() / var_y)
+    return out
+
+
+# ----------------------------------------------------------------------------------------------------------- Evaluation
+def evaluate(agent, eval_envs, num_eval_steps: int, device) -> dict[str, float]:
+    """Runs the deterministic policy (the Gaussian's mean) for num_eval_steps; means over the episodes that finished."""
+    bounds = action_bounds(eval_envs, device)
+    obs, _ = eval_envs.reset()
+    stats = EpisodeStats()
+    for _ in range(num_eval_steps):
+        with torch.no_grad():
+            action = agent.get_action(obs.to(device), deterministic=True)
+        obs, _, _, _, infos = eval_envs.step(clip_action(action, *bounds))
+        stats.add(infos)
+    means = stats.means()
+    means["num_episodes"] = int(stats.count)
+    return means
+
+
+def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
+    space = envs.single_action_space
+    return (torch.as_tensor(space.low, dtype=torch.float32, device=device),
+            torch.as_tensor(space.high, dtype=torch.float32, device=device))
+
+
+# ---------------------------------------------------------------------------------------------- Logging and checkpoints
+def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs):
+    """Written to a temporary file and renamed, so a crash never leaves a truncated checkpoint under the real name."""
+    state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
+                 iteration=iteration, obs_shape=list(envs.single_observation_space.shape),
+                 act_shape=list(envs.single_action_space.shape))
+    tmp = path.with_name(path.name + ".tmp")
+    torch.save(state, tmp)
+    os.replace(tmp, path)
+
+
+def load_checkpoint(path: str, device) -> dict:
+    """A ppo.py checkpoint, or upstream ManiSkill's bare agent state_dict; one-line errors for a missing or bad file."""
+    if not os.path.isfile(path):
+        fail(f"checkpoint {path} does not exist; pass the path of a .pt file written by ppo.py, e.g. runs/<run>/final_ckpt.pt")
+    try:
+        ckpt = torch.load(path, map_location=device, weights_only=True)
+    except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
+        fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no detail'}); "
+             "it is truncated or not a ppo.py checkpoint")
+    if not isinstance(ckpt, dict):
+        fail(f"checkpoint {path} holds a {type(ckpt).__name__}, not a ppo.py checkpoint")
+    return ckpt if "agent" in ckpt else dict(agent=ckpt)
+
+
+def load_agent(agent, ckpt: dict, path: str, envs):
+    obs_shape, act_shape = list(envs.single_observation_space.shape), list(envs.single_action_space.shape)
+    saved = (ckpt.get("obs_shape"), ckpt.get("act_shape"))
+    if saved[0] is not None and list(saved) != [obs_shape, act_shape]:
+        fail(f"checkpoint {path} was made for observations {saved[0]} and actions {saved[1]}, but this task gives "
+             f"{obs_shape} and {act_shape}; use the --env-id/--control-mode it was trained with")
+    try:
+        agent.load_state_dict(ckpt["agent"])
+    except (RuntimeError, KeyError) as e:
+        fail(f"checkpoint {path} does not fit this agent ({str(e).splitlines()[0]}); use the --env-id/--control-mode "
+             "it was trained with")
+
+
+def log_scalars(writer, prefix: str, values: dict, step: int):
+    for k, v in values.items():
+        writer.add_scalar(f"{prefix}/{k}", v, step)
+
+
+def format_duration(seconds: float) -> str:
+    seconds = int(seconds)
+    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+def check_writable(directory: Path):
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        probe = directory / ".write_test"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        fail(f"cannot write the run directory {directory} ({e.strerror}); run from a writable directory")
+
+
+def warn_short_eval(args: Args, eval_envs):
+    horizon = eval_envs.max_episode_steps
+    if horizon is not None and args.num_eval_steps < horizon:
+        print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps ({horizon}): "
+              f"with partial resets off no eval episode can finish, so eval metrics stay empty. Use --num-eval-steps {horizon}.")
+
+
+# ----------------------------------------------------------------------------------------------------------------- main
+def main(argv: Optional[list[str]] = None):
+    import tyro
+
+    args = tyro.cli(Args, args=argv)
+    args, backend = resolve_args(args, torch.cuda.is_available())
+    check_env_id(args.env_id)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+    ckpt = load_checkpoint(args.checkpoint, device) if args.checkpoint else None
+    if args.exp_name is None:
+        args.exp_name = Path(__file__).stem
+    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+    run_dir = Path("runs") / run_name
+    check_writable(run_dir)
+    check_vulkan()
+
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    if backend == "cpu":
+        torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
+
+    video_dir = run_dir / "videos" if args.capture_video else None
+    eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True, video_dir=video_dir)
+    warn_short_eval(args, eval_envs)
+    if args.evaluate:
+        run_evaluation_only(args, eval_envs, ckpt, device)
+        return
+    train_video_dir = run_dir / "train_videos" if args.save_train_video_freq else None
+    envs = make_envs(args, backend, args.num_envs, for_eval=False, video_dir=train_video_dir)
+    try:
+        train(args, run_dir, envs, eval_envs, ckpt, device, backend)
+    finally:
+        envs.close()
+        eval_envs.close()
+
+
+def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
+    agent = Agent(eval_envs).to(device)
+    load_agent(agent, ckpt, args.checkpoint, eval_envs)
+    agent.eval()
+    try:
+        metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
+    finally:
+        eval_envs.close()
+    print(json.dumps(metrics, indent=2))
+    out = Path(args.checkpoint).with_suffix(".eval.json")
+    tmp = out.with_name(out.name + ".tmp")
+    tmp.write_text(json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2))
+    os.replace(tmp, out)
+    print(f"wrote {out}")
+
+
+def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
+    from torch.utils.tensorboard import SummaryWriter
+
+    agent = Agent(envs).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    if ckpt is not None:
+        load_agent(agent, ckpt, args.checkpoint, envs)
+        if "optimizer" in ckpt:
+            optimizer.load_state_dict(ckpt["optimizer"])
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)
+    writer = SummaryWriter(str(run_dir))
+    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+    print(f"run {run_dir}: {args.env_id}, {backend.upper()} simulation, {args.num_envs} envs, device {device}, "
+          f"{args.num_iterations} iterations of {args.batch_size} steps")
+
+    obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
+    buf = Rollout.empty(args.num_steps, args.num_envs, obs_shape, act_shape, device)
+    bounds = action_bounds(envs, device)
+    next_obs, _ = envs.reset(seed=args.seed)
+    eval_envs.reset(seed=args.seed)
+    next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
+    global_step, eval_success, start_time = 0, float("nan"), time.time()
+
+    def evaluate_and_checkpoint(iteration, name):
+        nonlocal eval_success
+        agent.eval()
+        metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
+        agent.train()
+        log_scalars(writer, "eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
+        eval_success = metrics.get("success_once", float("nan"))
+        if args.save_model:
+            save_checkpoint(run_dir / name, agent, optimizer, args, global_step, iteration, envs)
+
+    for iteration in range(1, args.num_iterations + 1):
+        if (iteration - 1) % args.eval_freq == 0:
+            evaluate_and_checkpoint(iteration, f"ckpt_{iteration}.pt")
+        if args.anneal_lr:
+            optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate
+
+        rollout_start = time.time()
+        agent.eval()
+        next_obs, next_done, episode_stats = collect_rollout(agent, envs, buf, next_obs, next_done, args, bounds, device)
+        global_step += args.batch_size
+        with torch.no_grad():
+            next_value = agent.get_value(next_obs).view(-1)
+            advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value, next_done,
+                                              args.gamma, args.gae_lambda, args.finite_horizon_gae)
+        rollout_time = time.time() - rollout_start
+
+        update_start = time.time()
+        agent.train()
+        losses = ppo_update(agent, optimizer, buf, advantages, returns, args)
+        update_time = time.time() - update_start
+
+        elapsed = time.time() - start_time
+        sps = int(global_step / elapsed)
+        log_scalars(writer, "train", episode_stats.means(), global_step)
+        log_scalars(writer, "losses", losses, global_step)
+        log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
+        log_scalars(writer, "time", dict(rollout_time=rollout_time, update_time=update_time), global_step)
+        eta = elapsed / iteration * (args.num_iterations - iteration)
+        print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
+              f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
+
+    evaluate_and_checkpoint(args.num_iterations, "final_ckpt.pt")
+    print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once {eval_success:.2f}"
+          + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
+    writer.close()
+
+
+if __name__ == "__main__":
+    main()
