@@ -12,12 +12,15 @@ from __future__ import annotations
 import difflib
 import functools
 import json
+import multiprocessing as mp
 import os
 import random
+import signal
 import sys
 import time
+import warnings
 from collections import defaultdict
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -51,7 +54,12 @@ class Args:
     evaluate: bool = False
     """only evaluate the policy of --checkpoint, print the metrics and write them as JSON beside it"""
     checkpoint: Optional[str] = None
-    """path to a checkpoint (.pt) to start training or evaluation from"""
+    """path to a checkpoint (.pt) to start training or evaluation from (a new run, with fresh step counts)"""
+    resume: Optional[str] = None
+    """continue the run of this checkpoint: its run directory, args, step, optimizer, LR schedule and RNG states;
+    flags given now that differ from their defaults override its args (e.g. a larger --total-timesteps)"""
+    env_worker_timeout: float = 300.0
+    """seconds a CPU env worker process may take to answer before it counts as hung"""
 
     env_id: str = "PickCube-v1"
     """the ManiSkill task id"""
@@ -261,25 +269,31 @@ def make_cpu_worker_env(env_kwargs, ignore_terminations, **kwargs):
     """One CPUGymWrapper env in its own process; torch must not spawn threads that fight the other workers."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
+    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
     torch.set_num_threads(1)
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
 
 
+class EnvWorkerError(RuntimeError):
+    """A CPU env worker process died, hung or raised."""
+
+
 class CPUVectorEnv(gym.vector.VectorWrapper):
     """An AsyncVectorEnv of CPUGymWrapper envs, seen exactly as ManiSkillVectorEnv is seen on GPU: batched torch tensors,
-    and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask."""
+    and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask. A worker
+    that dies, hangs past `timeout` seconds or raises becomes one EnvWorkerError naming its index."""
 
-    def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int]):
+    def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int], timeout: float):
         super().__init__(env)
-        self.max_episode_steps = max_episode_steps
+        self.max_episode_steps, self.timeout, self.failed = max_episode_steps, timeout, False
 
     def reset(self, *, seed=None, options=None):
-        obs, info = self.env.reset(seed=seed, options=options)
+        obs, info = self._call(self.env.reset_async, self.env.reset_wait, seed=seed, options=options)
         return torch.from_numpy(obs), info
 
     def step(self, actions):
-        obs, rew, term, trunc, info = self.env.step(actions.cpu().numpy())
+        obs, rew, term, trunc, info = self._call(self.env.step_async, self.env.step_wait, actions.cpu().numpy())
         obs, term, trunc = torch.from_numpy(obs), torch.from_numpy(term), torch.from_numpy(trunc)
         if "final_info" in info:
             done = info["_final_info"]
@@ -289,6 +303,43 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
             episode = {k: torch.from_numpy(np.asarray(v)) for k, v in info["final_info"]["episode"].items()}
             info = dict(final_observation=final_obs, final_info=dict(episode=episode), _final_info=torch.from_numpy(done))
         return obs, torch.from_numpy(np.asarray(rew, dtype=np.float32)), term, trunc, info
+
+    def _call(self, start, wait, *args, **kwargs):
+        try:
+            start(*args, **kwargs)
+            return wait(timeout=self.timeout)
+        except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
+            self.failed = True
+            raise EnvWorkerError(self._describe(e)) from None
+
+    def _describe(self, error: Exception) -> str:
+        processes = self.env.processes
+        mp.connection.wait([p.sentinel for p in processes], timeout=1.0)  # a dying worker's exit code comes shortly
+        for i, process in enumerate(processes):
+            if process.exitcode is not None and process.exitcode != 0:
+                return f"CPU env worker {i} (pid {process.pid}) died with exit code {process.exitcode}"
+        if isinstance(error, mp.TimeoutError):
+            pipes = self.env.parent_pipes
+            hung = [i for i, pipe in enumerate(pipes) if pipe is not None and not pipe.poll()] or ["?"]
+            return (f"CPU env worker {hung[0]} (pid {self.env.processes[hung[0]].pid if hung[0] != '?' else '?'}) did "
+                    f"not answer within {self.timeout:g}s (--env-worker-timeout)")
+        return f"a CPU env worker failed: {type(error).__name__}: {error}"
+
+    def close(self, **kwargs):
+        if not (self.failed or self.env._state.value != "default"):
+            return self.env.close()
+        # a failed or interrupted call leaves AsyncVectorEnv waiting on dead or busy workers: terminate them instead
+        for process in self.env.processes:
+            if process.is_alive():
+                process.kill()  # SIGKILL: a stopped or hung worker ignores SIGTERM
+        try:
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore")  # "close while waiting for step": that is the point
+                self.env.close(terminate=True)
+        except (EOFError, OSError):
+            pass  # the pipes of terminated workers are already gone
+        finally:
+            self.env.closed = True
 
 
 def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
@@ -320,7 +371,7 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                for i in range(num_envs)]
         async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
                                                autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0])
+        return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0], args.env_worker_timeout)
     except AssertionError as e:
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
@@ -440,13 +491,16 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     return loss, stats
 
 
-def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> dict[str, float]:
-    """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl."""
+def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict[str, float], Optional[str]]:
+    """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl.
+    Returns the last minibatch's stats and the first quantity that became NaN/inf (loss, gradients, parameters)."""
     b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
     b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
     b_logprobs, b_values = buf.logprobs.reshape(-1), buf.values.reshape(-1)
     b_advantages, b_returns = advantages.reshape(-1), returns.reshape(-1)
     clipfracs, stats = [], {}
+    no = functools.partial(torch.zeros, (), dtype=torch.bool, device=b_obs.device)
+    nonfinite = dict(loss=no(), gradients=no())  # flags kept on the device: no sync per minibatch
     for _epoch in range(args.update_epochs):
         perm = torch.randperm(args.batch_size, device=b_obs.device)
         for start in range(0, args.batch_size, args.minibatch_size):
@@ -461,7 +515,9 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
                 break
             optimizer.zero_grad()
             loss.backward()
-            nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            nonfinite["loss"] |= ~torch.isfinite(loss)
+            nonfinite["gradients"] |= ~torch.isfinite(grad_norm)
             optimizer.step()
         else:
             continue
@@ -471,7 +527,9 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
     out = {k: float(v) for k, v in stats.items()}
     out["clipfrac"] = float(torch.stack(clipfracs).mean())
     out["explained_variance"] = float("nan") if var_y == 0 else float(1 - (y_true - y_pred).var() / var_y)
-    return out
+    nonfinite["parameters"] = ~torch.stack([torch.isfinite(p).all() for p in agent.parameters()]).all()
+    diverged = next((k for k, bad in nonfinite.items() if bad), None)
+    return out, diverged
 
 
 # ----------------------------------------------------------------------------------------------------------- Evaluation
@@ -497,22 +555,39 @@ def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 # ---------------------------------------------------------------------------------------------- Logging and checkpoints
+def rng_state() -> dict:
+    np_state = np.random.get_state()
+    return dict(torch=torch.get_rng_state(), python=random.getstate(),
+                cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+                numpy=[np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]])
+
+
+def set_rng_state(state: dict):
+    torch.set_rng_state(state["torch"].cpu())
+    if state["cuda"] and torch.cuda.is_available():
+        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+    name, keys, *rest = state["numpy"]
+    np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
+    random.setstate((state["python"][0], tuple(state["python"][1]), state["python"][2]))
+
+
 def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs):
-    """Written to a temporary file and renamed, so a crash never leaves a truncated checkpoint under the real name."""
+    """`iteration` counts the completed iterations. Written to a temporary file and renamed, so a crash never leaves a
+    truncated checkpoint under the real name."""
     state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
                  iteration=iteration, obs_shape=list(envs.single_observation_space.shape),
-                 act_shape=list(envs.single_action_space.shape))
+                 act_shape=list(envs.single_action_space.shape), rng=rng_state())
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
     os.replace(tmp, path)
 
 
-def load_checkpoint(path: str, device) -> dict:
+def load_checkpoint(path: str) -> dict:
     """A ppo.py checkpoint, or upstream ManiSkill's bare agent state_dict; one-line errors for a missing or bad file."""
     if not os.path.isfile(path):
         fail(f"checkpoint {path} does not exist; pass the path of a .pt file written by ppo.py, e.g. runs/<run>/final_ckpt.pt")
     try:
-        ckpt = torch.load(path, map_location=device, weights_only=True)
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
         fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no detail'}); "
              "it is truncated or not a ppo.py checkpoint")
@@ -561,19 +636,59 @@ def warn_short_eval(args: Args, eval_envs):
               f"with partial resets off no eval episode can finish, so eval metrics stay empty. Use --num-eval-steps {horizon}.")
 
 
+class StopSignals:
+    """The first SIGINT/SIGTERM asks training to stop at the next safe point (the end of an iteration); a second one
+    raises KeyboardInterrupt at once."""
+
+    def __enter__(self):
+        self.signum = None
+        self.previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        return self
+
+    def _handle(self, signum, frame):
+        if self.signum is not None:
+            raise KeyboardInterrupt
+        self.signum = signum
+        print(f"\n{signal.Signals(signum).name}: stopping after this iteration (send it again to stop at once)", flush=True)
+
+    def __exit__(self, *exc):
+        for sig, handler in self.previous.items():
+            signal.signal(sig, handler)
+
+
+def resumed_args(cli: Args, ckpt: dict, path: str) -> Args:
+    """The checkpoint's args, overridden by the flags given now that differ from their defaults."""
+    if cli.checkpoint or cli.evaluate:
+        fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
+    if "args" not in ckpt or "iteration" not in ckpt:
+        fail(f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
+             f"--checkpoint {path}")
+    names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
+    args = Args(**{k: v for k, v in ckpt["args"].items() if k in names})
+    defaults = Args()
+    for name in names:
+        if getattr(cli, name) != getattr(defaults, name):
+            setattr(args, name, getattr(cli, name))
+    args.resume, args.checkpoint = cli.resume, None
+    return args
+
+
 # ----------------------------------------------------------------------------------------------------------------- main
 def main(argv: Optional[list[str]] = None):
     import tyro
 
     args = tyro.cli(Args, args=argv)
+    ckpt = None
+    if args.resume:
+        ckpt = load_checkpoint(args.resume)
+        args = resumed_args(args, ckpt, args.resume)
     args, backend = resolve_args(args, torch.cuda.is_available())
     check_env_id(args.env_id)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    ckpt = load_checkpoint(args.checkpoint, device) if args.checkpoint else None
+    if args.checkpoint:
+        ckpt = load_checkpoint(args.checkpoint)
     if args.exp_name is None:
         args.exp_name = Path(__file__).stem
-    run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    run_dir = Path("runs") / run_name
+    run_dir = Path(args.resume).parent if args.resume else Path("runs") / f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
     check_writable(run_dir)
     check_vulkan()
 
@@ -581,32 +696,37 @@ def main(argv: Optional[list[str]] = None):
     np.random.seed(args.seed)
     torch.manual_seed(args.seed)
     torch.backends.cudnn.deterministic = args.torch_deterministic
+    # NaNs are caught after each update by the divergence check; validating every distribution only costs time
+    torch.distributions.Distribution.set_default_validate_args(False)
+    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
     if backend == "cpu":
         torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
 
-    video_dir = run_dir / "videos" if args.capture_video else None
-    eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True, video_dir=video_dir)
-    warn_short_eval(args, eval_envs)
-    if args.evaluate:
-        run_evaluation_only(args, eval_envs, ckpt, device)
-        return
-    train_video_dir = run_dir / "train_videos" if args.save_train_video_freq else None
-    envs = make_envs(args, backend, args.num_envs, for_eval=False, video_dir=train_video_dir)
+    envs = eval_envs = None
     try:
+        eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True,
+                              video_dir=run_dir / "videos" if args.capture_video else None)
+        warn_short_eval(args, eval_envs)
+        if args.evaluate:
+            return run_evaluation_only(args, eval_envs, ckpt, device)
+        envs = make_envs(args, backend, args.num_envs, for_eval=False,
+                         video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
         train(args, run_dir, envs, eval_envs, ckpt, device, backend)
+    except KeyboardInterrupt:
+        fail("interrupted a second time: stopped at once; the checkpoints already in " + str(run_dir) + " are intact")
+    except EnvWorkerError as e:
+        fail(str(e))
     finally:
-        envs.close()
-        eval_envs.close()
+        for e in (envs, eval_envs):
+            if e is not None:
+                e.close()
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     agent = Agent(eval_envs).to(device)
     load_agent(agent, ckpt, args.checkpoint, eval_envs)
     agent.eval()
-    try:
-        metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
-    finally:
-        eval_envs.close()
+    metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
     print(json.dumps(metrics, indent=2))
     out = Path(args.checkpoint).with_suffix(".eval.json")
     tmp = out.with_name(out.name + ".tmp")
@@ -620,10 +740,18 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
     agent = Agent(envs).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    completed, global_step = 0, 0  # completed iterations, and their env steps
     if ckpt is not None:
-        load_agent(agent, ckpt, args.checkpoint, envs)
+        load_agent(agent, ckpt, args.resume or args.checkpoint, envs)
         if "optimizer" in ckpt:
             optimizer.load_state_dict(ckpt["optimizer"])
+    if args.resume:
+        completed, global_step = ckpt["iteration"], ckpt["global_step"]
+        if completed >= args.num_iterations:
+            fail(f"{args.resume} has already completed {completed} of {args.num_iterations} iterations; pass a larger "
+                 "--total-timesteps to train further")
+        if "rng" in ckpt:
+            set_rng_state(ckpt["rng"])
     if args.track:
         try:
             import wandb
@@ -631,64 +759,89 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)
-    writer = SummaryWriter(str(run_dir))
+    # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
+    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if args.resume else None)
     writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-    print(f"run {run_dir}: {args.env_id}, {backend.upper()} simulation, {args.num_envs} envs, device {device}, "
-          f"{args.num_iterations} iterations of {args.batch_size} steps")
+    print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
+          f"{args.num_envs} envs, device {device}, iterations {completed + 1}..{args.num_iterations} of {args.batch_size} steps")
 
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
     buf = Rollout.empty(args.num_steps, args.num_envs, obs_shape, act_shape, device)
     bounds = action_bounds(envs, device)
-    next_obs, _ = envs.reset(seed=args.seed)
-    eval_envs.reset(seed=args.seed)
+    next_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
+    eval_envs.reset(seed=args.seed + global_step)
     next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
-    global_step, eval_success, start_time = 0, float("nan"), time.time()
+    eval_success, start_time, start_step, last_ckpt = float("nan"), time.time(), global_step, None
 
-    def evaluate_and_checkpoint(iteration, name):
+    def checkpoint(name):
+        nonlocal last_ckpt
+        save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs)
+        last_ckpt = run_dir / name
+        return last_ckpt
+
+    def evaluate_and_checkpoint(name):
         nonlocal eval_success
         agent.eval()
         metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
-        agent.train()
         log_scalars(writer, "eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
         eval_success = metrics.get("success_once", float("nan"))
         if args.save_model:
-            save_checkpoint(run_dir / name, agent, optimizer, args, global_step, iteration, envs)
+            checkpoint(name)
 
-    for iteration in range(1, args.num_iterations + 1):
-        if (iteration - 1) % args.eval_freq == 0:
-            evaluate_and_checkpoint(iteration, f"ckpt_{iteration}.pt")
-        if args.anneal_lr:
-            optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate
+    def stop_with_checkpoint(reason: str, code):
+        path = checkpoint("last_ckpt.pt")
+        writer.close()
+        print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
+        print(f"resume with: python {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
+        sys.exit(code)
 
-        rollout_start = time.time()
-        agent.eval()
-        next_obs, next_done, episode_stats = collect_rollout(agent, envs, buf, next_obs, next_done, args, bounds, device)
-        global_step += args.batch_size
-        with torch.no_grad():
-            next_value = agent.get_value(next_obs).view(-1)
-            advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value, next_done,
-                                              args.gamma, args.gae_lambda, args.finite_horizon_gae)
-        rollout_time = time.time() - rollout_start
+    with StopSignals() as stop:
+        try:
+            for iteration in range(completed + 1, args.num_iterations + 1):
+                if (iteration - 1) % args.eval_freq == 0:
+                    evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
+                if args.anneal_lr:
+                    optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate
 
-        update_start = time.time()
-        agent.train()
-        losses = ppo_update(agent, optimizer, buf, advantages, returns, args)
-        update_time = time.time() - update_start
+                rollout_start = time.time()
+                agent.eval()
+                next_obs, next_done, episode_stats = collect_rollout(agent, envs, buf, next_obs, next_done, args, bounds,
+                                                                     device)
+                with torch.no_grad():
+                    next_value = agent.get_value(next_obs).view(-1)
+                    advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value,
+                                                      next_done, args.gamma, args.gae_lambda, args.finite_horizon_gae)
+                rollout_time = time.time() - rollout_start
 
-        elapsed = time.time() - start_time
-        sps = int(global_step / elapsed)
-        log_scalars(writer, "train", episode_stats.means(), global_step)
-        log_scalars(writer, "losses", losses, global_step)
-        log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-        log_scalars(writer, "time", dict(rollout_time=rollout_time, update_time=update_time), global_step)
-        eta = elapsed / iteration * (args.num_iterations - iteration)
-        print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-              f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
+                update_start = time.time()
+                agent.train()
+                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
+                update_time = time.time() - update_start
+                if diverged:
+                    writer.close()
+                    fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
+                         f"was saved (last good checkpoint: {last_ckpt or 'none'}); try a lower --learning-rate or "
+                         "--reward-scale")
+                completed, global_step = iteration, global_step + args.batch_size
 
-    evaluate_and_checkpoint(args.num_iterations, "final_ckpt.pt")
+                elapsed = time.time() - start_time
+                sps = int((global_step - start_step) / elapsed)
+                log_scalars(writer, "train", episode_stats.means(), global_step)
+                log_scalars(writer, "losses", losses, global_step)
+                log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
+                log_scalars(writer, "time", dict(rollout_time=rollout_time, update_time=update_time), global_step)
+                eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
+                print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
+                      f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
+                if stop.signum is not None:
+                    stop_with_checkpoint(f"stopped by {signal.Signals(stop.signum).name}", 128 + stop.signum)
+        except EnvWorkerError as e:
+            stop_with_checkpoint(str(e), 1)
+
+    evaluate_and_checkpoint("final_ckpt.pt")
+    writer.close()
     print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once {eval_success:.2f}"
           + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
-    writer.close()
 
 
 if __name__ == "__main__":
