@@ -265,12 +265,13 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, video_dir=None
     return env
 
 
-def make_cpu_worker_env(env_kwargs, ignore_terminations, **kwargs):
+def make_cpu_worker_env(env_kwargs, ignore_terminations, torch_seed, **kwargs):
     """One CPUGymWrapper env in its own process; torch must not spawn threads that fight the other workers."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
     signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
     torch.set_num_threads(1)
+    torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
 
@@ -300,7 +301,8 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
             final_obs = obs.clone()
             for i in np.flatnonzero(done):
                 final_obs[i] = torch.from_numpy(info["final_obs"][i])
-            episode = {k: torch.from_numpy(np.asarray(v)) for k, v in info["final_info"]["episode"].items()}
+            episode = {k: torch.from_numpy(np.asarray(v)) for k, v in info["final_info"]["episode"].items()
+                       if not k.startswith("_")}  # gymnasium's own "_<key>" presence masks
             info = dict(final_observation=final_obs, final_info=dict(episode=episode), _final_info=torch.from_numpy(done))
         return obs, torch.from_numpy(np.asarray(rew, dtype=np.float32)), term, trunc, info
 
@@ -367,6 +369,7 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
             envs.max_episode_steps = max_steps
             return envs
         fns = [functools.partial(make_cpu_worker_env, env_kwargs, ignore_terminations, env_id=args.env_id,
+                                 torch_seed=int(np.random.SeedSequence([args.seed, for_eval, i]).generate_state(1)[0]),
                                  video_dir=video_dir / f"env{i}" if video_dir else None, **video)
                for i in range(num_envs)]
         async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
@@ -589,8 +592,10 @@ def load_checkpoint(path: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
-        fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {str(e).splitlines()[0] if str(e) else 'no detail'}); "
-             "it is truncated or not a ppo.py checkpoint")
+        # torch wraps the unpickler's reason in advice about weights_only=False, which does not apply here
+        detail = str(e).split("WeightsUnpickler error:")[-1].strip().splitlines() or ["no detail"]
+        fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {detail[0]}); it is truncated, corrupted or not a "
+             "ppo.py checkpoint")
     if not isinstance(ckpt, dict):
         fail(f"checkpoint {path} holds a {type(ckpt).__name__}, not a ppo.py checkpoint")
     return ckpt if "agent" in ckpt else dict(agent=ckpt)
@@ -605,8 +610,8 @@ def load_agent(agent, ckpt: dict, path: str, envs):
     try:
         agent.load_state_dict(ckpt["agent"])
     except (RuntimeError, KeyError) as e:
-        fail(f"checkpoint {path} does not fit this agent ({str(e).splitlines()[0]}); use the --env-id/--control-mode "
-             "it was trained with")
+        detail = "; ".join(line.strip() for line in str(e).splitlines()[1:3]) or str(e)
+        fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode it was trained with")
 
 
 def log_scalars(writer, prefix: str, values: dict, step: int):
@@ -619,14 +624,16 @@ def format_duration(seconds: float) -> str:
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-def check_writable(directory: Path):
+def check_writable(run_dir: Path):
+    """Creates the run directory's parent and proves it writable; the run directory itself comes with the first file,
+    so a run that fails its checks leaves no empty one behind."""
     try:
-        directory.mkdir(parents=True, exist_ok=True)
-        probe = directory / ".write_test"
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        probe = run_dir.parent / f".write_test_{os.getpid()}"
         probe.write_text("")
         probe.unlink()
     except OSError as e:
-        fail(f"cannot write the run directory {directory} ({e.strerror}); run from a writable directory")
+        fail(f"cannot write the run directory {run_dir} ({e.strerror}); run from a writable directory")
 
 
 def warn_short_eval(args: Args, eval_envs):
@@ -683,6 +690,9 @@ def main(argv: Optional[list[str]] = None):
         ckpt = load_checkpoint(args.resume)
         args = resumed_args(args, ckpt, args.resume)
     args, backend = resolve_args(args, torch.cuda.is_available())
+    if args.resume and ckpt["iteration"] >= args.num_iterations:
+        fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
+             "--total-timesteps to train further")
     check_env_id(args.env_id)
     if args.checkpoint:
         ckpt = load_checkpoint(args.checkpoint)
@@ -747,9 +757,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             optimizer.load_state_dict(ckpt["optimizer"])
     if args.resume:
         completed, global_step = ckpt["iteration"], ckpt["global_step"]
-        if completed >= args.num_iterations:
-            fail(f"{args.resume} has already completed {completed} of {args.num_iterations} iterations; pass a larger "
-                 "--total-timesteps to train further")
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
     if args.track:
