@@ -162,6 +162,8 @@ def resolve_args(args: Args, cuda_available: bool) -> tuple[Args, str]:
     for name in ("num_envs", "num_eval_envs", "num_steps", "num_eval_steps", "num_minibatches", "update_epochs", "eval_freq"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step is lr / (1 - beta1)
+        fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
     args.batch_size = args.num_envs * args.num_steps
@@ -269,9 +271,10 @@ def make_cpu_worker_env(env_kwargs, ignore_terminations, torch_seed, **kwargs):
     """One CPUGymWrapper env in its own process; torch must not spawn threads that fight the other workers."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
-    signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
-    torch.set_num_threads(1)
-    torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
+    if mp.parent_process() is not None:  # AsyncVectorEnv also builds env 0 in the trainer, to read the spaces
+        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
+        torch.set_num_threads(1)
+        torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
 
@@ -355,6 +358,8 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                       reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq)
     if args.control_mode is not None:
         env_kwargs["control_mode"] = args.control_mode
+    if not torch.cuda.is_available():
+        env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
     video = {}
     if video_dir is not None:
         trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
@@ -372,8 +377,14 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                                  torch_seed=int(np.random.SeedSequence([args.seed, for_eval, i]).generate_state(1)[0]),
                                  video_dir=video_dir / f"env{i}" if video_dir else None, **video)
                for i in range(num_envs)]
-        async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
-                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        # workers inherit the blocked SIGINT, so a Ctrl-C while they start (importing torch) cannot kill them with a
+        # traceback; the trainer gets it once they are up
+        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
+        try:
+            async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
+                                                   autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        finally:
+            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
         return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0], args.env_worker_timeout)
     except AssertionError as e:
         if "not in supported modes" in str(e):
@@ -574,11 +585,11 @@ def set_rng_state(state: dict):
     random.setstate((state["python"][0], tuple(state["python"][1]), state["python"][2]))
 
 
-def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs):
-    """`iteration` counts the completed iterations. Written to a temporary file and renamed, so a crash never leaves a
-    truncated checkpoint under the real name."""
+def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs, evaluated: bool):
+    """`iteration` counts the completed iterations; `evaluated`: this state's evaluation is logged already. Written to
+    a temporary file and renamed, so a crash never leaves a truncated checkpoint under the real name."""
     state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
-                 iteration=iteration, obs_shape=list(envs.single_observation_space.shape),
+                 iteration=iteration, evaluated=evaluated, obs_shape=list(envs.single_observation_space.shape),
                  act_shape=list(envs.single_action_space.shape), rng=rng_state())
     tmp = path.with_name(path.name + ".tmp")
     torch.save(state, tmp)
@@ -663,8 +674,19 @@ class StopSignals:
             signal.signal(sig, handler)
 
 
-def resumed_args(cli: Args, ckpt: dict, path: str) -> Args:
-    """The checkpoint's args, overridden by the flags given now that differ from their defaults."""
+def flags_given(argv: list[str]) -> set[str]:
+    """The Args fields that the command line sets (--name, --name=value, --no-name), whatever the values."""
+    names = {f.name for f in fields(Args)}
+    given = set()
+    for token in argv:
+        if token.startswith("--"):
+            name = token[2:].split("=")[0].replace("-", "_")
+            given.add(name[3:] if name.startswith("no_") and name[3:] in names else name)
+    return given & names
+
+
+def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
+    """The checkpoint's args, overridden by the flags given on this command line."""
     if cli.checkpoint or cli.evaluate:
         fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
     if "args" not in ckpt or "iteration" not in ckpt:
@@ -672,10 +694,8 @@ def resumed_args(cli: Args, ckpt: dict, path: str) -> Args:
              f"--checkpoint {path}")
     names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
     args = Args(**{k: v for k, v in ckpt["args"].items() if k in names})
-    defaults = Args()
-    for name in names:
-        if getattr(cli, name) != getattr(defaults, name):
-            setattr(args, name, getattr(cli, name))
+    for name in given & names:
+        setattr(args, name, getattr(cli, name))
     args.resume, args.checkpoint = cli.resume, None
     return args
 
@@ -684,11 +704,12 @@ def resumed_args(cli: Args, ckpt: dict, path: str) -> Args:
 def main(argv: Optional[list[str]] = None):
     import tyro
 
+    argv = sys.argv[1:] if argv is None else argv
     args = tyro.cli(Args, args=argv)
     ckpt = None
     if args.resume:
         ckpt = load_checkpoint(args.resume)
-        args = resumed_args(args, ckpt, args.resume)
+        args = resumed_args(args, flags_given(argv), ckpt, args.resume)
     args, backend = resolve_args(args, torch.cuda.is_available())
     if args.resume and ckpt["iteration"] >= args.num_iterations:
         fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
@@ -714,16 +735,19 @@ def main(argv: Optional[list[str]] = None):
 
     envs = eval_envs = None
     try:
+        if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
+            envs = make_envs(args, backend, args.num_envs, for_eval=False,
+                             video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
         eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True,
                               video_dir=run_dir / "videos" if args.capture_video else None)
         warn_short_eval(args, eval_envs)
         if args.evaluate:
             return run_evaluation_only(args, eval_envs, ckpt, device)
-        envs = make_envs(args, backend, args.num_envs, for_eval=False,
-                         video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
         train(args, run_dir, envs, eval_envs, ckpt, device, backend)
-    except KeyboardInterrupt:
-        fail("interrupted a second time: stopped at once; the checkpoints already in " + str(run_dir) + " are intact")
+    except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
+        where = f"the checkpoints already in {run_dir} are intact" if run_dir.exists() else "nothing was written"
+        print(f"error: interrupted: stopped at once; {where}", file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
     except EnvWorkerError as e:
         fail(str(e))
     finally:
@@ -779,10 +803,11 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     eval_envs.reset(seed=args.seed + global_step)
     next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
     eval_success, start_time, start_step, last_ckpt = float("nan"), time.time(), global_step, None
+    evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
 
-    def checkpoint(name):
+    def checkpoint(name, evaluated=False):
         nonlocal last_ckpt
-        save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs)
+        save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs, evaluated)
         last_ckpt = run_dir / name
         return last_ckpt
 
@@ -793,7 +818,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
         log_scalars(writer, "eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
         eval_success = metrics.get("success_once", float("nan"))
         if args.save_model:
-            checkpoint(name)
+            checkpoint(name, evaluated=True)
 
     def stop_with_checkpoint(reason: str, code):
         path = checkpoint("last_ckpt.pt")
@@ -805,7 +830,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     with StopSignals() as stop:
         try:
             for iteration in range(completed + 1, args.num_iterations + 1):
-                if (iteration - 1) % args.eval_freq == 0:
+                if (iteration - 1) % args.eval_freq == 0 and not (iteration == completed + 1 and evaluated_already):
                     evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
                 if args.anneal_lr:
                     optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate

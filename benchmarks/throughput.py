@@ -19,7 +19,8 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import ppo  # noqa: E402
-from benchmarks.summarize import load_scalars  # noqa: E402
+sys.path.insert(0, str(ROOT / "benchmarks"))
+from summarize import load_scalars  # noqa: E402
 
 
 def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, int]:

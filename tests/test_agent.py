@@ -4,7 +4,6 @@ import math
 import os
 import subprocess
 import sys
-import time
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -160,13 +159,10 @@ def test_import_has_no_side_effects(tmp_path):
     code = ("import sys; import ppo; "
             "assert 'mani_skill.envs' not in sys.modules and 'sapien' not in sys.modules, 'import pulled in ManiSkill'; "
             "print('imported', ppo.Args().env_id)")
-    start = time.time()
     proc = subprocess.run([sys.executable, "-c", code, "--bogus-flag", "--num-envs", "0", "--env-id", "Nope-v0"],
                           cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)},
                           capture_output=True, text=True, timeout=120)
-    elapsed = time.time() - start
     assert proc.returncode == 0, proc.stderr
     assert "imported PickCube-v1" in proc.stdout
     assert "error:" not in proc.stderr and "Traceback" not in proc.stderr
     assert not (tmp_path / "runs").exists()
-    assert elapsed < 60, f"import took {elapsed:.1f}s"

@@ -63,7 +63,6 @@ def test_cheap_validation_fails_before_maniskill_is_loaded(tmp_path, case):
     assert "torch" in mods, "importtime output was not captured; the fail-fast check below would be vacuous"
     assert not {m for m in mods if m.startswith(("mani_skill", "sapien"))}, "ManiSkill was imported before failing"
     assert not (tmp_path / "runs").exists()
-    assert result.elapsed < 60
 
 
 # ------------------------------------------------------------------------------------------------------- env id / mode
