@@ -48,7 +48,7 @@ class Args:
     wandb_entity: Optional[str] = None
     """the wandb entity (team)"""
     capture_video: bool = True
-    """record evaluation episodes to runs/{run_name}/videos (CPU simulation renders with lavapipe: slow)"""
+    """record evaluation episodes to runs/{run_name}/videos (on CPU simulation off unless given: lavapipe is slow)"""
     save_model: bool = True
     """save a checkpoint at every evaluation and at the end, in runs/{run_name}"""
     evaluate: bool = False
@@ -70,15 +70,15 @@ class Args:
     learning_rate: float = 3e-4
     """the learning rate of the optimizer"""
     num_envs: Optional[int] = None
-    """parallel training envs (default: 512 on GPU; on CPU, one process each: 4 per core, capped by memory and 64)"""
+    """parallel training envs (default: 512 on GPU; on CPU, one process each: 8 per core, capped by memory and 64)"""
     num_eval_envs: int = 8
     """parallel evaluation envs"""
     partial_reset: bool = True
     """reset each training env when its episode ends (terminates or truncates); otherwise only at truncation"""
     eval_partial_reset: bool = False
     """same for the eval envs; off, so that every eval episode runs its full horizon"""
-    num_steps: int = 50
-    """steps per env per rollout"""
+    num_steps: Optional[int] = None
+    """steps per env per rollout (default: 50 on GPU, 100 on CPU)"""
     num_eval_steps: int = 50
     """steps per env per evaluation; at least the task's max episode steps, or no episode finishes"""
     reconfiguration_freq: Optional[int] = None
@@ -94,7 +94,7 @@ class Args:
     gae_lambda: float = 0.9
     """the lambda of generalised advantage estimation"""
     num_minibatches: Optional[int] = None
-    """minibatches per epoch (default: 32 on GPU, 8 on CPU)"""
+    """minibatches per epoch (default: 32 on GPU, 4 on CPU)"""
     update_epochs: Optional[int] = None
     """passes over the batch per update (default: 4 on GPU, 8 on CPU)"""
     norm_adv: bool = True
@@ -131,8 +131,10 @@ class Args:
     """(computed) total_timesteps // batch_size"""
 
 
-GPU_DEFAULTS = dict(num_envs=512, num_minibatches=32, update_epochs=4)
-CPU_DEFAULTS = dict(num_minibatches=8, update_epochs=8)  # num_envs: cpu_default_num_envs()
+# Upstream's defaults on GPU. CPU simulation affords a few envs only, and their small batches made PPO unstable; a
+# 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (README, "Learning on CPU").
+GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4)
+CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_envs: cpu_default_num_envs()
 CPU_ENV_MEMORY_GB = 0.55  # resident memory of one ManiSkill CPU env process
 
 
@@ -142,15 +144,17 @@ def fail(message: str):
 
 
 def cpu_default_num_envs(num_eval_envs: int) -> int:
-    """4 env processes per core (the sim waits on IPC), leaving room in memory for the eval envs and the trainer."""
+    """8 env processes per core (each waits on IPC much of the time), leaving room in memory for the eval envs and the
+    trainer."""
     cores = len(os.sched_getaffinity(0))
     memory_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     by_memory = int(0.6 * memory_gb / CPU_ENV_MEMORY_GB) - num_eval_envs
-    return max(1, min(4 * cores, by_memory, 64))
+    return max(1, min(8 * cores, by_memory, 64))
 
 
-def resolve_args(args: Args, cuda_available: bool) -> tuple[Args, str]:
-    """Pick the backend, fill the backend's defaults, derive the batch sizes and reject bad flags before any env exists."""
+def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset()) -> tuple[Args, str]:
+    """Pick the backend, fill the backend's defaults, derive the batch sizes and reject bad flags before any env exists.
+    `given`: the fields set on the command line, which no preset overrides."""
     if args.sim_backend == "gpu" and not cuda_available:
         fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
     backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
@@ -159,6 +163,9 @@ def resolve_args(args: Args, cuda_available: bool) -> tuple[Args, str]:
     for k, v in defaults.items():
         if getattr(args, k) is None:
             setattr(args, k, v)
+    if backend == "cpu" and args.capture_video and "capture_video" not in given:
+        args.capture_video = False  # lavapipe renders ~0.1 s a frame: eval videos would take most of a CPU run
+        preset.append("capture_video=False")
     for name in ("num_envs", "num_eval_envs", "num_steps", "num_eval_steps", "num_minibatches", "update_epochs", "eval_freq"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
@@ -706,11 +713,13 @@ def main(argv: Optional[list[str]] = None):
 
     argv = sys.argv[1:] if argv is None else argv
     args = tyro.cli(Args, args=argv)
+    given = flags_given(argv)
     ckpt = None
     if args.resume:
         ckpt = load_checkpoint(args.resume)
-        args = resumed_args(args, flags_given(argv), ckpt, args.resume)
-    args, backend = resolve_args(args, torch.cuda.is_available())
+        args = resumed_args(args, given, ckpt, args.resume)
+        given = {f.name for f in fields(Args)}  # the run's presets were applied when it started
+    args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
     if args.resume and ckpt["iteration"] >= args.num_iterations:
         fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
              "--total-timesteps to train further")

@@ -1,0 +1,36 @@
+"""Args: the backend presets and the command-line flags that override them (resolve_args, flags_given)."""
+
+import ppo
+
+
+def test_gpu_keeps_upstream_defaults():
+    args, backend = ppo.resolve_args(ppo.Args(), cuda_available=True)
+    assert backend == "gpu"
+    assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (512, 50, 32, 4)
+    assert args.capture_video is True
+    assert args.batch_size == 512 * 50 and args.minibatch_size == 512 * 50 // 32
+
+
+def test_cpu_preset_applies_where_no_flag_was_given():
+    args, backend = ppo.resolve_args(ppo.Args(), cuda_available=False)
+    assert backend == "cpu"
+    assert args.num_envs == ppo.cpu_default_num_envs(args.num_eval_envs)
+    assert (args.num_steps, args.num_minibatches, args.update_epochs) == (100, 4, 8)
+    assert args.capture_video is False, "lavapipe video is off by default on CPU"
+
+
+def test_cpu_preset_never_overrides_a_given_flag():
+    cli = ppo.Args(num_envs=3, num_steps=40, num_minibatches=3, update_epochs=2, capture_video=True)
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"capture_video"}))
+    assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (3, 40, 3, 2)
+    assert args.capture_video is True
+
+
+def test_cpu_default_num_envs_is_bounded():
+    n = ppo.cpu_default_num_envs(num_eval_envs=8)
+    assert 1 <= n <= 64
+
+
+def test_flags_given_reads_every_spelling():
+    argv = ["--num-envs", "4", "--num_steps=10", "--no-capture-video", "--seed", "1", "--bogus", "x"]
+    assert ppo.flags_given(argv) == {"num_envs", "num_steps", "capture_video", "seed"}
