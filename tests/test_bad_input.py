@@ -67,7 +67,7 @@ def test_cheap_validation_fails_before_maniskill_is_loaded(tmp_path, case):
 
 # ------------------------------------------------------------------------------------------------------- env id / mode
 def test_unknown_env_id_suggests_the_close_match(tmp_path):
-    result = run_ppo(["--env-id", "PushCub-v1", "--num-envs", "2", "--total-timesteps", "100",
+    result = run_ppo(["--env-id", "PushCub-v1", "--num-envs", "2", "--num-steps", "50", "--total-timesteps", "100",
                       "--num-minibatches", "2"], tmp_path, timeout=120)
     last = assert_user_error(result, "unknown --env-id", "PushCub-v1")
     assert "did you mean" in last and "PushCube-v1" in last
