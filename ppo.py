@@ -438,10 +438,6 @@ class EpisodeStats:
         return {k: float(v) / n for k, v in self.sums.items()} if n else {}
 
 
-def clip_action(action: torch.Tensor, low: torch.Tensor, high: torch.Tensor) -> torch.Tensor:
-    return torch.clamp(action, low, high)
-
-
 def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
     """Steps all envs num_steps times with the current policy; returns the state to continue from and episode stats."""
     stats = EpisodeStats()
@@ -451,7 +447,7 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
         with torch.no_grad():
             action, logprob, _, value = agent.get_action_and_value(next_obs)
         buf.values[step], buf.actions[step], buf.logprobs[step] = value.flatten(), action, logprob
-        next_obs, reward, terminations, truncations, infos = envs.step(clip_action(action, *bounds))
+        next_obs, reward, terminations, truncations, infos = envs.step(torch.clamp(action, *bounds))
         next_obs, terminations, truncations = next_obs.to(device), terminations.to(device), truncations.to(device)
         next_done = (terminations | truncations).float()
         buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
@@ -562,7 +558,7 @@ def evaluate(agent, eval_envs, num_eval_steps: int, device) -> dict[str, float]:
     for _ in range(num_eval_steps):
         with torch.no_grad():
             action = agent.get_action(obs.to(device), deterministic=True)
-        obs, _, _, _, infos = eval_envs.step(clip_action(action, *bounds))
+        obs, _, _, _, infos = eval_envs.step(torch.clamp(action, *bounds))
         stats.add(infos)
     means = stats.means()
     means["num_episodes"] = int(stats.count)
@@ -592,15 +588,19 @@ def set_rng_state(state: dict):
     random.setstate((state["python"][0], tuple(state["python"][1]), state["python"][2]))
 
 
+def write_atomically(path: Path, write):
+    """`write(tmp_path)` then a rename, so a crash never leaves a truncated file under the real name."""
+    tmp = path.with_name(path.name + ".tmp")
+    write(tmp)
+    os.replace(tmp, path)
+
+
 def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs, evaluated: bool):
-    """`iteration` counts the completed iterations; `evaluated`: this state's evaluation is logged already. Written to
-    a temporary file and renamed, so a crash never leaves a truncated checkpoint under the real name."""
+    """`iteration` counts the completed iterations; `evaluated`: this state's evaluation is logged already."""
     state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
                  iteration=iteration, evaluated=evaluated, obs_shape=list(envs.single_observation_space.shape),
                  act_shape=list(envs.single_action_space.shape), rng=rng_state())
-    tmp = path.with_name(path.name + ".tmp")
-    torch.save(state, tmp)
-    os.replace(tmp, path)
+    write_atomically(path, lambda tmp: torch.save(state, tmp))
 
 
 def load_checkpoint(path: str) -> dict:
@@ -772,9 +772,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
     print(json.dumps(metrics, indent=2))
     out = Path(args.checkpoint).with_suffix(".eval.json")
-    tmp = out.with_name(out.name + ".tmp")
-    tmp.write_text(json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2))
-    os.replace(tmp, out)
+    report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
+    write_atomically(out, lambda tmp: tmp.write_text(report))
     print(f"wrote {out}")
 
 

@@ -125,3 +125,14 @@ def trained_single_novideo(tmp_path_factory) -> TrainedRun:
 def trained_single_novideo_again(tmp_path_factory) -> TrainedRun:
     """Exactly the same command as trained_single_novideo, in another directory: for the determinism check."""
     return _train(tmp_path_factory, "single_novideo_again", SINGLE_NOVIDEO)
+
+
+def assert_user_error(result: Result, *fragments) -> str:
+    """A user mistake: non-zero exit, no traceback, and a last stderr line "error: ..." holding every fragment."""
+    assert result.returncode != 0, result.describe()
+    assert "Traceback" not in result.stderr, result.describe()
+    last = result.last_stderr_line()
+    assert last.startswith("error:"), result.describe()
+    for fragment in fragments:
+        assert fragment in last, f"{fragment!r} not in the error line {last!r}"
+    return last

@@ -5,7 +5,7 @@ from pathlib import Path
 
 import pytest
 
-from conftest import run_ppo
+from conftest import assert_user_error, run_ppo
 
 TINY = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-steps", "50", "--num-minibatches", "2",
         "--num-eval-envs", "1", "--no-capture-video"]
@@ -17,16 +17,6 @@ def copy_checkpoint(trained, tmp_path, name="final_ckpt.pt") -> Path:
     dest.parent.mkdir(parents=True, exist_ok=True)
     shutil.copy(trained.run_dir / name, dest)
     return dest
-
-
-def assert_user_error(result, *fragments):
-    assert result.returncode != 0, result.describe()
-    assert "Traceback" not in result.stderr, result.describe()
-    last = result.last_stderr_line()
-    assert last.startswith("error:"), result.describe()
-    for fragment in fragments:
-        assert fragment in last, f"{fragment!r} not in the error line {last!r}"
-    return last
 
 
 def imported_modules(stderr: str) -> set[str]:

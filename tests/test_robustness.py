@@ -24,7 +24,7 @@ import psutil
 import pytest
 import torch
 
-from conftest import PPO_PATH, Result, read_scalars, run_dirs, run_ppo, single_run_dir
+from conftest import PPO_PATH, Result, assert_user_error, read_scalars, run_dirs, run_ppo, single_run_dir
 
 BASE = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-eval-envs", "1", "--num-steps", "50",
         "--num-minibatches", "2", "--no-capture-video"]
@@ -213,16 +213,6 @@ def assert_same_tensors(a: dict, b: dict):
     assert a.keys() == b.keys()
     different = [k for k in a if not torch.equal(a[k], b[k])]
     assert not different, f"tensors differ: {different}"
-
-
-def assert_user_error(result: Result, *fragments) -> str:
-    assert result.returncode != 0, result.describe()
-    assert "Traceback" not in result.stderr, result.describe()
-    last = result.last_stderr_line()
-    assert last.startswith("error:"), result.describe()
-    for fragment in fragments:
-        assert fragment in last, f"{fragment!r} not in the error line {last!r}"
-    return last
 
 
 def copy_run(src_run_dir: Path, cwd: Path) -> Path:
@@ -519,20 +509,25 @@ def test_huge_learning_rate_diverges_cleanly(tmp_path):
 
 
 # ------------------------------------------------------------------------------------------------ 5. env worker crash
-@pytest.fixture(scope="module")
-def killed_worker(tmp_path_factory):
+def signal_env_worker(cwd, args, index: int, sig):
+    """Sends `sig` to env worker `index` once iteration 2 has begun; returns (Stopped, the worker's pid, seconds from
+    the signal to ppo.py's exit). LiveRun.kill_all sends SIGCONT + SIGKILL to leftovers whatever happens."""
     victim = {}
 
-    def kill_one(live: LiveRun):
+    def send(live: LiveRun):
         live.wait_for("iter 2/", timeout=180)
         workers = num_worker_processes(live)
-        victim["pid"] = workers[1].pid
-        victim["time"] = time.time()
-        workers[1].send_signal(signal.SIGKILL)
+        victim["pid"], victim["time"] = workers[index].pid, time.time()
+        workers[index].send_signal(sig)
         return len(workers)
 
-    stopped = stopped_run(tmp_path_factory.mktemp("killed_worker"), LONG_ARGS, kill_one)
+    stopped = stopped_run(cwd, args, send)
     return stopped, victim["pid"], stopped.exit_time - victim["time"]
+
+
+@pytest.fixture(scope="module")
+def killed_worker(tmp_path_factory):
+    return signal_env_worker(tmp_path_factory.mktemp("killed_worker"), LONG_ARGS, 1, signal.SIGKILL)
 
 
 def test_killed_env_worker_stops_with_a_checkpoint(killed_worker):
@@ -551,17 +546,8 @@ def test_killed_env_worker_exits_promptly_without_survivors(killed_worker):
 
 @pytest.fixture(scope="module")
 def hung_worker(tmp_path_factory):
-    victim = {}
-
-    def stop_one(live: LiveRun):
-        live.wait_for("iter 2/", timeout=180)
-        workers = num_worker_processes(live)
-        victim["pid"], victim["time"] = workers[0].pid, time.time()
-        workers[0].send_signal(signal.SIGSTOP)  # kill_all sends SIGCONT + SIGKILL to leftovers whatever happens
-        return len(workers)
-
-    stopped = stopped_run(tmp_path_factory.mktemp("hung_worker"), LONG_ARGS + ["--env-worker-timeout", "5"], stop_one)
-    return stopped, victim["pid"], stopped.exit_time - victim["time"]
+    return signal_env_worker(tmp_path_factory.mktemp("hung_worker"), LONG_ARGS + ["--env-worker-timeout", "5"], 0,
+                             signal.SIGSTOP)
 
 
 def test_hung_env_worker_times_out_with_a_checkpoint(hung_worker):
