@@ -354,6 +354,21 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
             self.env.closed = True
 
 
+def start_helper_processes_ignoring_sigint():
+    """Starts multiprocessing's fork server and resource tracker with SIGINT ignored, which they keep across exec and
+    pass on to every env worker: a Ctrl-C (sent to the whole process group) while the fork server imports this file
+    would otherwise kill it with a traceback. The trainer keeps its own handler."""
+    import multiprocessing.forkserver
+    import multiprocessing.resource_tracker
+
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        multiprocessing.resource_tracker.ensure_running()
+        multiprocessing.forkserver.ensure_running()
+    finally:
+        signal.signal(signal.SIGINT, previous)
+
+
 def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
     """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs: one
     process each. Both return torch tensors and ManiSkill's info layout, so the training loop has one code path."""
@@ -384,14 +399,9 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                                  torch_seed=int(np.random.SeedSequence([args.seed, for_eval, i]).generate_state(1)[0]),
                                  video_dir=video_dir / f"env{i}" if video_dir else None, **video)
                for i in range(num_envs)]
-        # workers inherit the blocked SIGINT, so a Ctrl-C while they start (importing torch) cannot kill them with a
-        # traceback; the trainer gets it once they are up
-        signal.pthread_sigmask(signal.SIG_BLOCK, {signal.SIGINT})
-        try:
-            async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
-                                                   autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        finally:
-            signal.pthread_sigmask(signal.SIG_UNBLOCK, {signal.SIGINT})
+        start_helper_processes_ignoring_sigint()
+        async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
+                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0], args.env_worker_timeout)
     except AssertionError as e:
         if "not in supported modes" in str(e):
