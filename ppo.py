@@ -449,15 +449,18 @@ class EpisodeStats:
 
 
 def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
-    """Steps all envs num_steps times with the current policy; returns the state to continue from and episode stats."""
-    stats = EpisodeStats()
+    """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
+    the seconds spent inside envs.step (the simulator's share of the rollout)."""
+    stats, env_time = EpisodeStats(), 0.0
     buf.final_values.zero_()
     for step in range(args.num_steps):
         buf.obs[step], buf.dones[step] = next_obs, next_done
         with torch.no_grad():
             action, logprob, _, value = agent.get_action_and_value(next_obs)
         buf.values[step], buf.actions[step], buf.logprobs[step] = value.flatten(), action, logprob
+        step_start = time.perf_counter()
         next_obs, reward, terminations, truncations, infos = envs.step(torch.clamp(action, *bounds))
+        env_time += time.perf_counter() - step_start
         next_obs, terminations, truncations = next_obs.to(device), terminations.to(device), truncations.to(device)
         next_done = (terminations | truncations).float()
         buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
@@ -469,7 +472,7 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
             with torch.no_grad():
                 final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
             buf.final_values[step] = torch.where(bootstrap, final_value, 0.0)
-    return next_obs, next_done, stats
+    return next_obs, next_done, stats, env_time
 
 
 # ------------------------------------------------------------------------------------------------------------------ GAE
@@ -791,7 +794,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     from torch.utils.tensorboard import SummaryWriter
 
     agent = Agent(envs).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
     completed, global_step = 0, 0  # completed iterations, and their env steps
     if ckpt is not None:
         load_agent(agent, ckpt, args.resume or args.checkpoint, envs)
@@ -822,6 +825,9 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
     eval_success, start_time, start_step, last_ckpt = float("nan"), time.time(), global_step, None
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
+    # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
+    rollout_threads = torch.get_num_threads()
+    update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
 
     def checkpoint(name, evaluated=False):
         nonlocal last_ckpt
@@ -855,8 +861,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
                 rollout_start = time.time()
                 agent.eval()
-                next_obs, next_done, episode_stats = collect_rollout(agent, envs, buf, next_obs, next_done, args, bounds,
-                                                                     device)
+                next_obs, next_done, episode_stats, env_time = collect_rollout(agent, envs, buf, next_obs, next_done, args,
+                                                                               bounds, device)
                 with torch.no_grad():
                     next_value = agent.get_value(next_obs).view(-1)
                     advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value,
@@ -865,7 +871,9 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
                 update_start = time.time()
                 agent.train()
+                torch.set_num_threads(update_threads)
                 losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
+                torch.set_num_threads(rollout_threads)
                 update_time = time.time() - update_start
                 if diverged:
                     writer.close()
@@ -879,7 +887,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 log_scalars(writer, "train", episode_stats.means(), global_step)
                 log_scalars(writer, "losses", losses, global_step)
                 log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                log_scalars(writer, "time", dict(rollout_time=rollout_time, update_time=update_time), global_step)
+                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_step_time=env_time, update_time=update_time), global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
                 print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
                       f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)

@@ -4,10 +4,17 @@ Raw: random actions through the training envs exactly as ppo.py builds them (sam
 reconfiguration). Training: ppo.py itself (rollout + update + the periodic evaluation; start-up excluded), read from
 the charts/SPS it logs.
 
-    python benchmarks/throughput.py --env-id PushCube-v1 [--raw-steps 4000] [--train-steps 40000] [-- ppo.py flags]
+    python benchmarks/throughput.py --env-id PushCube-v1 [--repeats 2] [--raw-steps 8000] [--train-steps 32000] [-- ppo.py flags]
+
+A shared machine's speed drifts by ±15% over minutes, so each training run is bracketed by raw measurements (raw,
+train, raw, train, ..., raw) and every ratio divides by the mean of the raw figures on either side of it. The
+training time is also split, from the times ppo.py logs, into simulating (inside envs.step), policy inference and
+buffers, update, and the rest (evaluation, logging). Simulating under the policy's actions can be slower than under
+random ones: a policy that touches the cube makes contacts for PhysX to solve.
 """
 
 import argparse
+import statistics
 import subprocess
 import sys
 import tempfile
@@ -45,26 +52,43 @@ def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, int]:
     return n * args.num_envs / elapsed, args.num_envs
 
 
-def train_sps(env_id: str, ppo_flags: list[str], steps: int) -> float:
+def train_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, dict]:
+    """ppo.py's own SPS over the whole run, and the shares of its wall time spent in rollout, update and the rest."""
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, str(ROOT / "ppo.py"), "--env-id", env_id, "--total-timesteps", str(steps),
                "--no-capture-video", "--no-save-model", *ppo_flags]
         subprocess.run(cmd, cwd=tmp, check=True, stdout=subprocess.DEVNULL)
         (run,) = (Path(tmp) / "runs").iterdir()
-        return load_scalars(run)["charts/SPS"][-1].value
+        scalars = load_scalars(run)
+        sps = scalars["charts/SPS"][-1]
+        total = sps.step / sps.value
+        rollout, sim, update = (sum(e.value for e in scalars[f"time/{k}_time"]) for k in ("rollout", "env_step", "update"))
+        return sps.value, dict(sim=sim / total, inference=(rollout - sim) / total, update=update / total,
+                               other=1 - (rollout + update) / total, policy_sim_sps=sps.step / sim)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="PushCube-v1")
-    parser.add_argument("--raw-steps", type=int, default=4000, help="env steps (all envs) for the raw measurement")
-    parser.add_argument("--train-steps", type=int, default=40000, help="--total-timesteps of the training measurement")
+    parser.add_argument("--raw-steps", type=int, default=8000, help="env steps (all envs) per raw measurement")
+    parser.add_argument("--train-steps", type=int, default=32000, help="--total-timesteps of each training run")
+    parser.add_argument("--repeats", type=int, default=2, help="training runs, each bracketed by raw measurements")
     parser.add_argument("ppo_flags", nargs="*", help="extra ppo.py flags for both measurements (after --)")
     args = parser.parse_args()
     raw, num_envs = raw_sps(args.env_id, args.ppo_flags, args.raw_steps)
-    train = train_sps(args.env_id, args.ppo_flags, args.train_steps)
-    print(f"{args.env_id}, {num_envs} envs: raw simulator {raw:.0f} SPS, ppo.py training {train:.0f} SPS, "
-          f"ratio {train / raw:.2f}")
+    ratios = []
+    for _ in range(args.repeats):
+        train, shares = train_sps(args.env_id, args.ppo_flags, args.train_steps)
+        raw_after, _ = raw_sps(args.env_id, args.ppo_flags, args.raw_steps)
+        ratios.append(train / ((raw + raw_after) / 2))
+        print(f"{args.env_id}, {num_envs} envs: raw simulator {raw:.0f} then {raw_after:.0f} SPS, ppo.py training "
+              f"{train:.0f} SPS, ratio {ratios[-1]:.2f}. Training time: simulating {shares['sim']:.0%} (at "
+              f"{shares['policy_sim_sps']:.0f} SPS under the policy's actions), policy inference and buffers "
+              f"{shares['inference']:.0%}, update {shares['update']:.0%}, evaluation and the rest {shares['other']:.0%}",
+              flush=True)
+        raw = raw_after
+    print(f"{args.env_id}: ratio {statistics.median(ratios):.2f} (median of {len(ratios)}: "
+          f"{', '.join(f'{r:.2f}' for r in ratios)})")
 
 
 if __name__ == "__main__":
