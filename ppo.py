@@ -361,6 +361,7 @@ def start_helper_processes_ignoring_sigint():
     import multiprocessing.forkserver
     import multiprocessing.resource_tracker
 
+    multiprocessing.set_forkserver_preload(["__main__", "mani_skill.envs"])
     previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
     try:
         multiprocessing.resource_tracker.ensure_running()
@@ -675,8 +676,11 @@ def warn_short_eval(args: Args, eval_envs):
 
 
 class StopSignals:
-    """The first SIGINT/SIGTERM asks training to stop at the next safe point (the end of an iteration); a second one
-    raises KeyboardInterrupt at once."""
+    """The first SIGINT/SIGTERM asks to stop at the next safe point (`until`: the end of an iteration, or once the envs
+    are built); a second one raises KeyboardInterrupt at once."""
+
+    def __init__(self, until: str = "after this iteration"):
+        self.until = until
 
     def __enter__(self):
         self.signum = None
@@ -687,7 +691,7 @@ class StopSignals:
         if self.signum is not None:
             raise KeyboardInterrupt
         self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: stopping after this iteration (send it again to stop at once)", flush=True)
+        print(f"\n{signal.Signals(signum).name}: stopping {self.until} (send it again to stop at once)", flush=True)
 
     def __exit__(self, *exc):
         for sig, handler in self.previous.items():
@@ -757,18 +761,23 @@ def main(argv: Optional[list[str]] = None):
 
     envs = eval_envs = None
     try:
-        if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
-            envs = make_envs(args, backend, args.num_envs, for_eval=False,
-                             video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
-        eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True,
-                              video_dir=run_dir / "videos" if args.capture_video else None)
+        # an env worker still starting when the trainer exits dies with a traceback: let a Ctrl-C wait for the envs
+        with StopSignals(until="once the envs are built") as stop:
+            if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
+                envs = make_envs(args, backend, args.num_envs, for_eval=False,
+                                 video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
+            eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True,
+                                  video_dir=run_dir / "videos" if args.capture_video else None)
+        if stop.signum is not None:
+            print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
+                  f"{nothing_lost(run_dir)}", file=sys.stderr)
+            sys.exit(128 + stop.signum)
         warn_short_eval(args, eval_envs)
         if args.evaluate:
             return run_evaluation_only(args, eval_envs, ckpt, device)
         train(args, run_dir, envs, eval_envs, ckpt, device, backend)
     except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
-        where = f"the checkpoints already in {run_dir} are intact" if run_dir.exists() else "nothing was written"
-        print(f"error: interrupted: stopped at once; {where}", file=sys.stderr)
+        print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
         sys.exit(128 + signal.SIGINT)
     except EnvWorkerError as e:
         fail(str(e))
@@ -776,6 +785,10 @@ def main(argv: Optional[list[str]] = None):
         for e in (envs, eval_envs):
             if e is not None:
                 e.close()
+
+
+def nothing_lost(run_dir: Path) -> str:
+    return f"the checkpoints already in {run_dir} are intact" if run_dir.exists() else "nothing was written"
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
