@@ -46,6 +46,15 @@ def test_tensorboard_holds_the_metrics(trained):
     assert all(0 < v <= 50 for _, v in scalars["eval/episode_len"])
 
 
+def test_time_split_is_consistent(trained):
+    """The simulator's share of each rollout is positive and no larger than the rollout (benchmarks/throughput.py
+    splits the training time with these)."""
+    scalars = read_scalars(trained.run_dir)
+    rollout, sim = scalars["time/rollout_time"], scalars["time/env_step_time"]
+    assert [s for s, _ in rollout] == [s for s, _ in sim] and len(sim) == 2
+    assert all(0 < t_sim <= t_rollout for (_, t_rollout), (_, t_sim) in zip(rollout, sim))
+
+
 def test_no_gymnasium_mask_keys_logged_as_metrics(trained_multi):
     scalars = read_scalars(trained_multi.run_dir)
     masks = [t for t in scalars if t.split("/", 1)[1].startswith("_")]
