@@ -6,7 +6,7 @@ the charts/SPS it logs.
 
     python benchmarks/throughput.py --env-id PushCube-v1 [--repeats 2] [--raw-steps 8000] [--train-steps 32000] [-- ppo.py flags]
 
-A shared machine's speed drifts by ±15% over minutes, so each training run is bracketed by raw measurements (raw,
+A shared machine's speed drifts by ±20% over minutes, so each training run is bracketed by raw measurements (raw,
 train, raw, train, ..., raw) and every ratio divides by the mean of the raw figures on either side of it. The
 training time is also split, from the times ppo.py logs, into simulating (inside envs.step), policy inference and
 buffers, update, and the rest (evaluation, logging). Simulating under the policy's actions can be slower than under
