@@ -354,10 +354,11 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
             self.env.closed = True
 
 
-def start_helper_processes_ignoring_sigint():
-    """Starts multiprocessing's fork server and resource tracker with SIGINT ignored, which they keep across exec and
-    pass on to every env worker: a Ctrl-C (sent to the whole process group) while the fork server imports this file
-    would otherwise kill it with a traceback. The trainer keeps its own handler."""
+def start_fork_server():
+    """Starts multiprocessing's fork server with ManiSkill imported, so that each env worker is forked with it instead
+    of importing it again (1.8 s each), and starts it and the resource tracker with SIGINT ignored, which they keep
+    across exec and pass on to every env worker: a Ctrl-C (sent to the whole process group) while the fork server
+    imports would otherwise kill it with a traceback. The trainer keeps its own handler."""
     import multiprocessing.forkserver
     import multiprocessing.resource_tracker
 
@@ -400,7 +401,7 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                                  torch_seed=int(np.random.SeedSequence([args.seed, for_eval, i]).generate_state(1)[0]),
                                  video_dir=video_dir / f"env{i}" if video_dir else None, **video)
                for i in range(num_envs)]
-        start_helper_processes_ignoring_sigint()
+        start_fork_server()
         async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
                                                autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0], args.env_worker_timeout)
@@ -900,7 +901,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 log_scalars(writer, "train", episode_stats.means(), global_step)
                 log_scalars(writer, "losses", losses, global_step)
                 log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_step_time=env_time, update_time=update_time), global_step)
+                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_step_time=env_time,
+                                                 update_time=update_time), global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
                 print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
                       f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)

@@ -26,8 +26,7 @@ import torch
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import ppo  # noqa: E402
-sys.path.insert(0, str(ROOT / "benchmarks"))
-from summarize import load_scalars  # noqa: E402
+from summarize import load_scalars  # noqa: E402  (beside this script, as in plot.py)
 
 
 def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, int]:
@@ -53,7 +52,9 @@ def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, int]:
 
 
 def train_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, dict]:
-    """ppo.py's own SPS over the whole run, and the shares of its wall time spent in rollout, update and the rest."""
+    """ppo.py's own SPS over the whole run; the shares of its wall time spent simulating (inside envs.step), in policy
+    inference and buffers (the rest of the rollout), in the update and in everything else (evaluation, logging); and
+    the simulator's SPS under the policy's actions."""
     with tempfile.TemporaryDirectory() as tmp:
         cmd = [sys.executable, str(ROOT / "ppo.py"), "--env-id", env_id, "--total-timesteps", str(steps),
                "--no-capture-video", "--no-save-model", *ppo_flags]
