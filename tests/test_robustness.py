@@ -82,10 +82,34 @@ class LiveRun:
             time.sleep(0.05)
         self.record_descendants()
 
+    def fork_servers(self, kids: list[psutil.Process]) -> list[psutil.Process]:
+        """The multiprocessing fork servers among `kids` (children of the main process); a process that has exited or
+        become a zombie since it was listed is none."""
+        servers = []
+        for k in kids:
+            try:
+                if k.ppid() == self.proc.pid and "multiprocessing.forkserver" in " ".join(k.cmdline()):
+                    servers.append(k)
+            except psutil.Error:  # gone, or a zombie whose command line cannot be read
+                pass
+        return servers
+
+    def env_workers_started(self) -> bool:
+        """Whether the fork server has forked any env worker yet."""
+        kids = self.record_descendants()
+        servers = {k.pid for k in self.fork_servers(kids)}
+        for k in kids:
+            try:
+                if k.ppid() in servers:
+                    return True
+            except psutil.Error:
+                pass
+        return False
+
     def env_workers(self) -> list[psutil.Process]:
         """The env worker processes: children of the forkserver server (itself a child of the main process)."""
         kids = self.record_descendants()
-        servers = [k for k in kids if k.ppid() == self.proc.pid and "multiprocessing.forkserver" in " ".join(k.cmdline())]
+        servers = self.fork_servers(kids)
         assert len(servers) == 1, [(k.pid, k.ppid(), k.cmdline()) for k in kids]
         return [k for k in kids if k.ppid() == servers[0].pid]
 
@@ -304,12 +328,7 @@ def test_ctrl_c_while_the_env_workers_start_stops_the_run(tmp_path):
     live = LiveRun(LONG_ARGS, tmp_path)
     try:
         deadline = time.time() + 180
-        while True:  # until the env worker processes exist (they take seconds to build their envs)
-            kids = live.record_descendants()
-            servers = {k.pid for k in kids if "multiprocessing.forkserver" in " ".join(k.cmdline())
-                       and k.ppid() == live.proc.pid}
-            if any(k.ppid() in servers for k in kids):
-                break
+        while not live.env_workers_started():  # they take seconds to build their envs: Ctrl-C while they do
             assert live.proc.poll() is None and "run runs/" not in live.stdout(), live.describe()
             assert time.time() < deadline, live.describe()
             time.sleep(0.05)
