@@ -22,6 +22,7 @@ import warnings
 from collections import defaultdict
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
+from types import SimpleNamespace
 from typing import Literal, Optional
 
 import gymnasium as gym
@@ -73,6 +74,9 @@ class Args:
     """parallel training envs (default: 512 on GPU; on CPU, one process each: 8 per core, capped by memory and 64)"""
     num_eval_envs: int = 8
     """parallel evaluation envs"""
+    env_workers: Optional[int] = None
+    """CPU simulation: the most worker processes each set of envs (training, evaluation) is spread over, each stepping
+    an equal share in turn (default: one per core)"""
     partial_reset: bool = True
     """reset each training env when its episode ends (terminates or truncates); otherwise only at truncation"""
     eval_partial_reset: bool = False
@@ -144,8 +148,8 @@ def fail(message: str):
 
 
 def cpu_default_num_envs(num_eval_envs: int) -> int:
-    """8 env processes per core (each waits on IPC much of the time), leaving room in memory for the eval envs and the
-    trainer."""
+    """8 envs per core (one worker process per core steps its 8 in turn), leaving room in memory for the eval envs and
+    the trainer."""
     cores = len(os.sched_getaffinity(0))
     memory_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     by_memory = int(0.6 * memory_gb / CPU_ENV_MEMORY_GB) - num_eval_envs
@@ -169,6 +173,8 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     for name in ("num_envs", "num_eval_envs", "num_steps", "num_eval_steps", "num_minibatches", "update_epochs", "eval_freq"):
         if getattr(args, name) < 1:
             fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
+    if args.env_workers is not None and args.env_workers < 1:
+        fail(f"--env-workers must be at least 1, got {args.env_workers}")
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step is lr / (1 - beta1)
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
@@ -274,16 +280,71 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, video_dir=None
     return env
 
 
-def make_cpu_worker_env(env_kwargs, ignore_terminations, torch_seed, **kwargs):
-    """One CPUGymWrapper env in its own process; torch must not spawn threads that fight the other workers."""
+def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
+    """One ManiSkill CPU env (CPU simulation runs one env per ManiSkill instance), with numpy in and out."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
-    if mp.parent_process() is not None:  # AsyncVectorEnv also builds env 0 in the trainer, to read the spaces
-        signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
-        torch.set_num_threads(1)
-        torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
+
+
+class EnvBatch(gym.Env):
+    """One worker process's share of the CPU envs, stepped one after another (a SyncVectorEnv that resets an episode in
+    the step that ends it), seen by AsyncVectorEnv as one env with batched spaces. One process per core steps 16 envs
+    on 2 cores 35-50% faster than one process per env, which spend the difference switching between processes. A step's
+    info is one object, `info["batch"]`: the env indices whose episodes ended, their final observations and metrics."""
+
+    def __init__(self, env_fns, torch_seed: int):
+        in_trainer = mp.parent_process() is None  # AsyncVectorEnv's copy in the trainer only reads the spaces
+        if not in_trainer:
+            signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
+            torch.set_num_threads(1)  # the other workers have the other cores
+            torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
+        self.envs = gym.vector.SyncVectorEnv(env_fns[:1] if in_trainer else env_fns,
+                                             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.single_observation_space = self.envs.single_observation_space
+        self.single_action_space = self.envs.single_action_space
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, len(env_fns))
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, len(env_fns))
+        self.metadata, self.render_mode = self.envs.metadata, self.envs.render_mode
+        self.max_episode_steps = self.envs.envs[0].get_wrapper_attr("_max_episode_steps")
+
+    def reset(self, *, seed=None, options=None):
+        obs, _ = self.envs.reset(seed=seed, options=options)  # env j gets seed + j
+        return obs, dict(batch=SimpleNamespace(ended=np.zeros(len(obs), dtype=bool)))
+
+    def step(self, actions):
+        obs, reward, terminated, truncated, info = self.envs.step(actions)
+        ended = info.get("_final_info", np.zeros(len(obs), dtype=bool))
+        batch = SimpleNamespace(ended=ended)  # a plain object: AsyncVectorEnv would try to merge a dict's arrays
+        if ended.any():
+            batch.final_obs = obs.copy()
+            batch.final_obs[ended] = np.stack(info["final_obs"][ended])
+            batch.episode = {k: v for k, v in info["final_info"]["episode"].items() if not k.startswith("_")}
+        return obs, reward, terminated, truncated, dict(batch=batch)
+
+    def close(self):
+        self.envs.close()
+
+
+def merge_batch_infos(batches, obs: np.ndarray) -> dict:
+    """The workers' step infos (EnvBatch's) as one ManiSkillVectorEnv-style info over all envs; `obs` is the step's
+    (workers, envs per worker, ...) observations, which stand in as final observations of the episodes that go on."""
+    ended = [b for b in batches if b.ended.any()]
+    if not ended:
+        return {}
+    final_obs = np.concatenate([b.final_obs if b.ended.any() else part for b, part in zip(batches, obs)])
+    zeros = {k: np.zeros_like(v) for k, v in ended[0].episode.items()}
+    episode = {k: torch.from_numpy(np.concatenate([b.episode[k] if b.ended.any() else zeros[k] for b in batches]))
+               for k in zeros}
+    return dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode),
+                _final_info=torch.from_numpy(np.concatenate([b.ended for b in batches])))
+
+
+def env_worker_count(num_envs: int, max_workers: int) -> int:
+    """The most worker processes, up to max_workers, that share num_envs evenly (each AsyncVectorEnv worker's batch
+    has one shape)."""
+    return max(d for d in range(1, min(num_envs, max_workers) + 1) if num_envs % d == 0)
 
 
 class EnvWorkerError(RuntimeError):
@@ -291,30 +352,37 @@ class EnvWorkerError(RuntimeError):
 
 
 class CPUVectorEnv(gym.vector.VectorWrapper):
-    """An AsyncVectorEnv of CPUGymWrapper envs, seen exactly as ManiSkillVectorEnv is seen on GPU: batched torch tensors,
-    and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask. A worker
-    that dies, hangs past `timeout` seconds or raises becomes one EnvWorkerError naming its index."""
+    """An AsyncVectorEnv of EnvBatch workers, seen exactly as ManiSkillVectorEnv is seen on GPU: one flat batch of torch
+    tensors, and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask.
+    A worker that dies, hangs past `timeout` seconds or raises becomes one EnvWorkerError naming its index."""
 
     def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int], timeout: float):
         super().__init__(env)
         self.max_episode_steps, self.timeout, self.failed = max_episode_steps, timeout, False
+        self.single_observation_space = env.get_attr("single_observation_space")[0]
+        self.single_action_space = env.get_attr("single_action_space")[0]
+        self.per_worker = env.single_observation_space.shape[0]
+        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
+        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
+
+    @property
+    def num_envs(self) -> int:
+        return self.env.num_envs * self.per_worker
 
     def reset(self, *, seed=None, options=None):
-        obs, info = self._call(self.env.reset_async, self.env.reset_wait, seed=seed, options=options)
-        return torch.from_numpy(obs), info
+        seeds = None if seed is None else [seed + w * self.per_worker for w in range(self.env.num_envs)]  # env i: seed + i
+        obs, info = self._call(self.env.reset_async, self.env.reset_wait, seed=seeds, options=options)
+        return torch.from_numpy(self._flat(obs)), {}
 
     def step(self, actions):
-        obs, rew, term, trunc, info = self._call(self.env.step_async, self.env.step_wait, actions.cpu().numpy())
-        obs, term, trunc = torch.from_numpy(obs), torch.from_numpy(term), torch.from_numpy(trunc)
-        if "final_info" in info:
-            done = info["_final_info"]
-            final_obs = obs.clone()
-            for i in np.flatnonzero(done):
-                final_obs[i] = torch.from_numpy(info["final_obs"][i])
-            episode = {k: torch.from_numpy(np.asarray(v)) for k, v in info["final_info"]["episode"].items()
-                       if not k.startswith("_")}  # gymnasium's own "_<key>" presence masks
-            info = dict(final_observation=final_obs, final_info=dict(episode=episode), _final_info=torch.from_numpy(done))
-        return obs, torch.from_numpy(np.asarray(rew, dtype=np.float32)), term, trunc, info
+        actions = actions.cpu().numpy().reshape(self.env.action_space.shape)
+        obs, rew, term, trunc, info = self._call(self.env.step_async, self.env.step_wait, actions)
+        info = merge_batch_infos(info["batch"], obs)
+        obs, term, trunc = (torch.from_numpy(self._flat(x)) for x in (obs, term, trunc))
+        return obs, torch.from_numpy(self._flat(rew).astype(np.float32)), term, trunc, info
+
+    def _flat(self, x: np.ndarray) -> np.ndarray:
+        return x.reshape((self.num_envs,) + x.shape[2:])
 
     def _call(self, start, wait, *args, **kwargs):
         try:
@@ -397,14 +465,23 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
             envs.max_episode_steps = max_steps
             return envs
-        fns = [functools.partial(make_cpu_worker_env, env_kwargs, ignore_terminations, env_id=args.env_id,
-                                 torch_seed=int(np.random.SeedSequence([args.seed, for_eval, i]).generate_state(1)[0]),
-                                 video_dir=video_dir / f"env{i}" if video_dir else None, **video)
-               for i in range(num_envs)]
+        max_workers = args.env_workers or len(os.sched_getaffinity(0))
+        workers = env_worker_count(num_envs, max_workers)
+        if workers < min(num_envs, max_workers):
+            print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker processes, "
+                  f"not {min(num_envs, max_workers)}, as each must hold as many envs; an env count divisible by "
+                  f"{max_workers} uses every core")
+        per_worker = num_envs // workers
+        env_fns = [functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id,
+                                     video_dir=video_dir / f"env{i}" if video_dir else None, **video)
+                   for i in range(num_envs)]
+        fns = [functools.partial(EnvBatch, env_fns[w * per_worker:(w + 1) * per_worker],
+                                 torch_seed=int(np.random.SeedSequence([args.seed, for_eval, w]).generate_state(1)[0]))
+               for w in range(workers)]
         start_fork_server()
         async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
-                                               autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        return CPUVectorEnv(async_envs, async_envs.get_attr("_max_episode_steps")[0], args.env_worker_timeout)
+                                               autoreset_mode=gym.vector.AutoresetMode.DISABLED)  # EnvBatch resets
+        return CPUVectorEnv(async_envs, async_envs.get_attr("max_episode_steps")[0], args.env_worker_timeout)
     except AssertionError as e:
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")

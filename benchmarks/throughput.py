@@ -10,7 +10,9 @@ A shared machine's speed drifts by ±20% over minutes, so each training run is b
 train, raw, train, ..., raw) and every ratio divides by the mean of the raw figures on either side of it. The
 training time is also split, from the times ppo.py logs, into simulating (inside envs.step), policy inference and
 buffers, update, and the rest (evaluation, logging). Simulating under the policy's actions can be slower than under
-random ones: a policy that touches the cube makes contacts for PhysX to solve.
+random ones: a policy that touches the cube makes contacts for PhysX to solve. So the script also prints the
+trainer's efficiency: training SPS over the simulator's SPS under the same run's actions, 1.0 for a trainer that costs
+nothing beyond the simulation.
 """
 
 import argparse
@@ -85,8 +87,8 @@ def main():
         print(f"{args.env_id}, {num_envs} envs: raw simulator {raw:.0f} then {raw_after:.0f} SPS, ppo.py training "
               f"{train:.0f} SPS, ratio {ratios[-1]:.2f}. Training time: simulating {shares['sim']:.0%} (at "
               f"{shares['policy_sim_sps']:.0f} SPS under the policy's actions), policy inference and buffers "
-              f"{shares['inference']:.0%}, update {shares['update']:.0%}, evaluation and the rest {shares['other']:.0%}",
-              flush=True)
+              f"{shares['inference']:.0%}, update {shares['update']:.0%}, evaluation and the rest {shares['other']:.0%}; "
+              f"trainer efficiency {shares['sim']:.2f}", flush=True)
         raw = raw_after
     print(f"{args.env_id}: ratio {statistics.median(ratios):.2f} (median of {len(ratios)}: "
           f"{', '.join(f'{r:.2f}' for r in ratios)})")

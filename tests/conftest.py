@@ -94,16 +94,19 @@ def _train(tmp_path_factory, name, extra) -> TrainedRun:
     return TrainedRun(result, single_run_dir(cwd), args)
 
 
+MULTI = ["--num-envs", "4", "--env-workers", "2", "--total-timesteps", "400", "--no-capture-video"]
+
+
 @pytest.fixture(scope="session")
 def trained_multi(tmp_path_factory) -> TrainedRun:
-    """num_envs 2 (one subprocess per env, AsyncVectorEnv path), no video: 2 iterations of 100 steps."""
-    return _train(tmp_path_factory, "multi", ["--num-envs", "2", "--total-timesteps", "200", "--no-capture-video"])
+    """num_envs 4 in 2 env worker processes of 2 envs (the AsyncVectorEnv path), no video: 2 iterations of 200 steps."""
+    return _train(tmp_path_factory, "multi", MULTI)
 
 
 @pytest.fixture(scope="session")
 def trained_multi_again(tmp_path_factory) -> TrainedRun:
     """Exactly the same command as trained_multi, in another directory: for the determinism check."""
-    return _train(tmp_path_factory, "multi_again", ["--num-envs", "2", "--total-timesteps", "200", "--no-capture-video"])
+    return _train(tmp_path_factory, "multi_again", MULTI)
 
 
 @pytest.fixture(scope="session")
