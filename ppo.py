@@ -818,29 +818,30 @@ def main(argv: Optional[list[str]] = None):
     if args.resume and ckpt["iteration"] >= args.num_iterations:
         fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
              "--total-timesteps to train further")
-    check_env_id(args.env_id)
-    if args.checkpoint:
-        ckpt = load_checkpoint(args.checkpoint)
-    if args.exp_name is None:
-        args.exp_name = Path(__file__).stem
-    run_dir = Path(args.resume).parent if args.resume else Path("runs") / f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-    check_writable(run_dir)
-    check_vulkan()
-
-    random.seed(args.seed)
-    np.random.seed(args.seed)
-    torch.manual_seed(args.seed)
-    torch.backends.cudnn.deterministic = args.torch_deterministic
-    # NaNs are caught after each update by the divergence check; validating every distribution only costs time
-    torch.distributions.Distribution.set_default_validate_args(False)
-    device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-    if backend == "cpu":
-        torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
-
-    envs = eval_envs = None
+    envs = eval_envs = run_dir = None
     try:
-        # an env worker still starting when the trainer exits dies with a traceback: let a Ctrl-C wait for the envs
+        # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
         with StopSignals(until="once the envs are built") as stop:
+            check_env_id(args.env_id)
+            if args.checkpoint:
+                ckpt = load_checkpoint(args.checkpoint)
+            if args.exp_name is None:
+                args.exp_name = Path(__file__).stem
+            run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
+            run_dir = Path(args.resume).parent if args.resume else Path("runs") / run_name
+            check_writable(run_dir)
+            check_vulkan()
+
+            random.seed(args.seed)
+            np.random.seed(args.seed)
+            torch.manual_seed(args.seed)
+            torch.backends.cudnn.deterministic = args.torch_deterministic
+            # NaNs are caught after each update by the divergence check; validating every distribution only costs time
+            torch.distributions.Distribution.set_default_validate_args(False)
+            device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+            if backend == "cpu":
+                torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
+
             if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
                 envs = make_envs(args, backend, args.num_envs, for_eval=False,
                                  video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
@@ -865,8 +866,8 @@ def main(argv: Optional[list[str]] = None):
                 e.close()
 
 
-def nothing_lost(run_dir: Path) -> str:
-    return f"the checkpoints already in {run_dir} are intact" if run_dir.exists() else "nothing was written"
+def nothing_lost(run_dir: Optional[Path]) -> str:
+    return f"the checkpoints already in {run_dir} are intact" if run_dir and run_dir.exists() else "nothing was written"
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):

@@ -324,6 +324,25 @@ def test_sigterm_leaves_no_env_worker_behind(extended_then_sigterm):
     assert_no_survivors(extended_then_sigterm)
 
 
+def test_ctrl_c_during_the_checks_before_the_envs_stops_cleanly(tmp_path):
+    """Ctrl-C while check_env_id imports ManiSkill (SAPIEN's library is loading) or check_vulkan probes the device."""
+    live = LiveRun(LONG_ARGS, tmp_path)
+    try:
+        deadline = time.time() + 120
+        while not any("sapien" in m.path for m in live.main.memory_maps()):
+            assert live.proc.poll() is None and time.time() < deadline, live.describe()
+            time.sleep(0.02)
+        assert not live.env_workers_started(), "too late: the checks are over"
+        os.killpg(live.proc.pid, signal.SIGINT)
+        result = live.finish(60)
+        assert result.returncode == 130, result.describe()
+        assert "Traceback" not in result.stderr, result.describe()
+        assert result.last_stderr_line().startswith("error: interrupted"), result.describe()
+        assert not run_dirs(tmp_path) or not any(run_dirs(tmp_path)[0].iterdir()), "nothing may be written"
+    finally:
+        live.kill_all()
+
+
 def test_ctrl_c_while_the_env_workers_start_stops_the_run(tmp_path):
     live = LiveRun(LONG_ARGS, tmp_path)
     try:
