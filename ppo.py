@@ -139,7 +139,7 @@ class Args:
 # 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (README, "Learning on CPU").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_envs: cpu_default_num_envs()
-CPU_ENV_MEMORY_GB = 0.55  # resident memory of one ManiSkill CPU env process
+CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
 
 def fail(message: str):
