@@ -71,12 +71,11 @@ class Args:
     learning_rate: float = 3e-4
     """the learning rate of the optimizer"""
     num_envs: Optional[int] = None
-    """parallel training envs (default: 512 on GPU; on CPU, one process each: 8 per core, capped by memory and 64)"""
+    """parallel training envs (default: 512 on GPU; on CPU 8 per core, capped by memory and at 64)"""
     num_eval_envs: int = 8
     """parallel evaluation envs"""
     env_workers: Optional[int] = None
-    """CPU simulation: the most worker processes each set of envs (training, evaluation) is spread over, each stepping
-    an equal share in turn (default: one per core)"""
+    """CPU simulation: at most this many worker processes per set of envs, each stepping an equal share (default: cores)"""
     partial_reset: bool = True
     """reset each training env when its episode ends (terminates or truncates); otherwise only at truncation"""
     eval_partial_reset: bool = False
@@ -291,7 +290,7 @@ def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
 class EnvBatch(gym.Env):
     """One worker process's share of the CPU envs, stepped one after another (a SyncVectorEnv that resets an episode in
     the step that ends it), seen by AsyncVectorEnv as one env with batched spaces. One process per core steps 16 envs
-    on 2 cores 35-50% faster than one process per env, which spend the difference switching between processes. A step's
+    on 2 cores 30-40% faster than one process per env, which spend the difference switching between processes. A step's
     info is one object, `info["batch"]`: the env indices whose episodes ended, their final observations and metrics."""
 
     def __init__(self, env_fns, torch_seed: int):
@@ -468,7 +467,8 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
         max_workers = args.env_workers or len(os.sched_getaffinity(0))
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
-            print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker processes, "
+            print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
+                  f"process{'es' if workers > 1 else ''}, "
                   f"not {min(num_envs, max_workers)}, as each must hold as many envs; an env count divisible by "
                   f"{max_workers} uses every core")
         per_worker = num_envs // workers
