@@ -169,11 +169,11 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     if backend == "cpu" and args.capture_video and "capture_video" not in given:
         args.capture_video = False  # lavapipe renders ~0.1 s a frame: eval videos would take most of a CPU run
         preset.append("capture_video=False")
-    for name in ("num_envs", "num_eval_envs", "num_steps", "num_eval_steps", "num_minibatches", "update_epochs", "eval_freq"):
-        if getattr(args, name) < 1:
-            fail(f"--{name.replace('_', '-')} must be at least 1, got {getattr(args, name)}")
-    if args.env_workers is not None and args.env_workers < 1:
-        fail(f"--env-workers must be at least 1, got {args.env_workers}")
+    for name in ("num_envs", "num_eval_envs", "env_workers", "num_steps", "num_eval_steps", "num_minibatches",
+                 "update_epochs", "eval_freq"):
+        value = getattr(args, name)
+        if value is not None and value < 1:  # env_workers may stay None: one per core
+            fail(f"--{name.replace('_', '-')} must be at least 1, got {value}")
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step is lr / (1 - beta1)
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
@@ -294,6 +294,8 @@ class EnvBatch(gym.Env):
     info is one object, `info["batch"]`: the env indices whose episodes ended, their final observations and metrics."""
 
     def __init__(self, env_fns, torch_seed: int):
+        from mani_skill.utils.gym_utils import find_max_episode_steps_value
+
         in_trainer = mp.parent_process() is None  # AsyncVectorEnv's copy in the trainer only reads the spaces
         if not in_trainer:
             signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
@@ -306,11 +308,11 @@ class EnvBatch(gym.Env):
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, len(env_fns))
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, len(env_fns))
         self.metadata, self.render_mode = self.envs.metadata, self.envs.render_mode
-        self.max_episode_steps = self.envs.envs[0].get_wrapper_attr("_max_episode_steps")
+        self.max_episode_steps = find_max_episode_steps_value(self.envs.envs[0])
 
     def reset(self, *, seed=None, options=None):
         obs, _ = self.envs.reset(seed=seed, options=options)  # env j gets seed + j
-        return obs, dict(batch=SimpleNamespace(ended=np.zeros(len(obs), dtype=bool)))
+        return obs, {}
 
     def step(self, actions):
         obs, reward, terminated, truncated, info = self.envs.step(actions)
