@@ -355,14 +355,18 @@ class EnvWorkerError(RuntimeError):
 class CPUVectorEnv(gym.vector.VectorWrapper):
     """An AsyncVectorEnv of EnvBatch workers, seen exactly as ManiSkillVectorEnv is seen on GPU: one flat batch of torch
     tensors, and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask.
-    A worker that dies, hangs past `timeout` seconds or raises becomes one EnvWorkerError naming its index."""
+    Beyond step(), each worker can be stepped on its own: send(i, actions) starts worker i on the actions of its envs
+    (`groups[i]`, a slice of the batch) and recv(i) returns that step, so the rollout need not wait for the slowest
+    worker at every step. A worker that dies, hangs past `timeout` seconds or raises becomes one EnvWorkerError naming
+    its index."""
 
     def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int], timeout: float):
         super().__init__(env)
-        self.max_episode_steps, self.timeout, self.failed = max_episode_steps, timeout, False
+        self.max_episode_steps, self.timeout, self.failed, self.pending = max_episode_steps, timeout, False, set()
         self.single_observation_space = env.get_attr("single_observation_space")[0]
         self.single_action_space = env.get_attr("single_action_space")[0]
         self.per_worker = env.single_observation_space.shape[0]
+        self.groups = [slice(w * self.per_worker, (w + 1) * self.per_worker) for w in range(env.num_envs)]
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
 
@@ -371,43 +375,74 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
         return self.env.num_envs * self.per_worker
 
     def reset(self, *, seed=None, options=None):
-        seeds = None if seed is None else [seed + w * self.per_worker for w in range(self.env.num_envs)]  # env i: seed + i
-        obs, info = self._call(self.env.reset_async, self.env.reset_wait, seed=seeds, options=options)
-        return torch.from_numpy(self._flat(obs)), {}
+        seeds = None if seed is None else [g.start + seed for g in self.groups]  # env i: seed + i
+        try:
+            self.env.reset_async(seed=seeds, options=options)
+            obs, _ = self.env.reset_wait(timeout=self.timeout)
+        except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
+            raise self._failure(e, None) from None
+        return torch.from_numpy(obs.reshape((self.num_envs,) + obs.shape[2:])), {}
 
     def step(self, actions):
-        actions = actions.cpu().numpy().reshape(self.env.action_space.shape)
-        obs, rew, term, trunc, info = self._call(self.env.step_async, self.env.step_wait, actions)
-        info = merge_batch_infos(info["batch"], obs)
-        obs, term, trunc = (torch.from_numpy(self._flat(x)) for x in (obs, term, trunc))
-        return obs, torch.from_numpy(self._flat(rew).astype(np.float32)), term, trunc, info
+        for i, group in enumerate(self.groups):
+            self.send(i, actions[group])
+        steps = [self._recv_numpy(i) for i in range(len(self.groups))]
+        obs, reward, terminated, truncated = (np.stack(x) for x in list(zip(*steps))[:4])
+        return self._as_torch(obs, reward, terminated, truncated, [batch for *_, batch in steps])
 
-    def _flat(self, x: np.ndarray) -> np.ndarray:
-        return x.reshape((self.num_envs,) + x.shape[2:])
-
-    def _call(self, start, wait, *args, **kwargs):
+    # AsyncVectorEnv steps all its workers at once; these are its step_async and step_wait for one worker, over the same
+    # pipe protocol: ("step", actions) goes out, ((None, rewards, terminated, truncated, info), True) comes back, with
+    # the observations written to the worker's slot of the shared memory.
+    def send(self, i: int, actions: torch.Tensor):
         try:
-            start(*args, **kwargs)
-            return wait(timeout=self.timeout)
-        except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
-            self.failed = True
-            raise EnvWorkerError(self._describe(e)) from None
+            self.env.parent_pipes[i].send(("step", actions.cpu().numpy()))
+        except Exception as e:
+            raise self._failure(e, i) from None
+        self.pending.add(i)
 
-    def _describe(self, error: Exception) -> str:
+    def recv(self, i: int):
+        obs, reward, terminated, truncated, batch = self._recv_numpy(i)
+        return self._as_torch(obs[None], reward[None], terminated[None], truncated[None], [batch])
+
+    def _recv_numpy(self, i: int):
+        pipe = self.env.parent_pipes[i]
+        try:
+            if not pipe.poll(self.timeout):
+                raise mp.TimeoutError()
+            result, ok = pipe.recv()
+            self.pending.discard(i)
+            if not ok:
+                _, exctype, value, _ = self.env.error_queue.get(timeout=self.timeout)
+                raise exctype(value)
+        except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
+            raise self._failure(e, i) from None
+        _, reward, terminated, truncated, info = result
+        return np.array(self.env.observations[i]), reward, terminated, truncated, info["batch"]
+
+    def _as_torch(self, obs, reward, terminated, truncated, batches):
+        """(workers, envs per worker, ...) numpy arrays and the workers' EnvBatch infos as one flat batch."""
+        info = merge_batch_infos(batches, obs)
+        obs, terminated, truncated = (torch.from_numpy(x.reshape((-1,) + x.shape[2:])) for x in (obs, terminated, truncated))
+        return obs, torch.from_numpy(reward.reshape(-1).astype(np.float32)), terminated, truncated, info
+
+    def _failure(self, error: Exception, worker: Optional[int]) -> EnvWorkerError:
+        self.failed = True
         processes = self.env.processes
         mp.connection.wait([p.sentinel for p in processes], timeout=1.0)  # a dying worker's exit code comes shortly
         for i, process in enumerate(processes):
             if process.exitcode is not None and process.exitcode != 0:
-                return f"CPU env worker {i} (pid {process.pid}) died with exit code {process.exitcode}"
+                return EnvWorkerError(f"CPU env worker {i} (pid {process.pid}) died with exit code {process.exitcode}")
         if isinstance(error, mp.TimeoutError):
             pipes = self.env.parent_pipes
-            hung = [i for i, pipe in enumerate(pipes) if pipe is not None and not pipe.poll()] or ["?"]
-            return (f"CPU env worker {hung[0]} (pid {self.env.processes[hung[0]].pid if hung[0] != '?' else '?'}) did "
-                    f"not answer within {self.timeout:g}s (--env-worker-timeout)")
-        return f"a CPU env worker failed: {type(error).__name__}: {error}"
+            hung = worker if worker is not None else next((i for i, p in enumerate(pipes) if p and not p.poll()), None)
+            pid = "?" if hung is None else processes[hung].pid
+            return EnvWorkerError(f"CPU env worker {'?' if hung is None else hung} (pid {pid}) did not answer within "
+                                  f"{self.timeout:g}s (--env-worker-timeout)")
+        which = "a CPU env worker" if worker is None else f"CPU env worker {worker}"
+        return EnvWorkerError(f"{which} failed: {type(error).__name__}: {error}")
 
     def close(self, **kwargs):
-        if not (self.failed or self.env._state.value != "default"):
+        if not (self.failed or self.pending or self.env._state.value != "default"):
             return self.env.close()
         # a failed or interrupted call leaves AsyncVectorEnv waiting on dead or busy workers: terminate them instead
         for process in self.env.processes:
@@ -421,6 +456,21 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
             pass  # the pipes of terminated workers are already gone
         finally:
             self.env.closed = True
+
+
+class OneGroup(gym.vector.VectorWrapper):
+    """In-process envs (GPU, or a single CPU env) with CPUVectorEnv's per-worker interface: all envs are one group,
+    which send() hands its actions and recv() steps."""
+
+    def __init__(self, env: gym.vector.VectorEnv, max_episode_steps: Optional[int]):
+        super().__init__(env)
+        self.groups, self.max_episode_steps, self.actions = [slice(0, env.num_envs)], max_episode_steps, None
+
+    def send(self, i: int, actions: torch.Tensor):
+        self.actions = actions
+
+    def recv(self, i: int):
+        return self.env.step(self.actions)
 
 
 def start_fork_server():
@@ -441,8 +491,9 @@ def start_fork_server():
 
 
 def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
-    """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs: one
-    process each. Both return torch tensors and ManiSkill's info layout, so the training loop has one code path."""
+    """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs:
+    worker processes, at most one per core, each stepping its share (CPUVectorEnv). Both return torch tensors in
+    ManiSkill's info layout and can step each group of envs on its own (send, recv): the training loop has one path."""
     from mani_skill.utils.gym_utils import find_max_episode_steps_value
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
@@ -464,8 +515,7 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                                      env_kwargs, video_dir, **video)
             max_steps = find_max_episode_steps_value(env)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
-            envs.max_episode_steps = max_steps
-            return envs
+            return OneGroup(envs, max_steps)
         max_workers = args.env_workers or len(os.sched_getaffinity(0))
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
@@ -531,29 +581,46 @@ class EpisodeStats:
 
 def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
     """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
-    the seconds spent inside envs.step (the simulator's share of the rollout)."""
-    stats, env_time = EpisodeStats(), 0.0
+    the seconds spent waiting for the envs. Each group of envs (a CPU worker process; in-process envs are one group)
+    gets its next actions as soon as its own step is back, while the other groups still simulate: waiting for every
+    worker at every step left a core idle 10-20% of the time on 2 cores. The policy does not change during the rollout,
+    so the values and log-probabilities are computed afterwards, for the whole rollout at once."""
+    stats, wait_time = EpisodeStats(), 0.0
+    next_obs, next_done = next_obs.clone(), next_done.clone()
     buf.final_values.zero_()
-    for step in range(args.num_steps):
-        buf.obs[step], buf.dones[step] = next_obs, next_done
+
+    def act(step: int, i: int):
+        group = envs.groups[i]
+        buf.obs[step, group], buf.dones[step, group] = next_obs[group], next_done[group]
         with torch.no_grad():
-            action, logprob, _, value = agent.get_action_and_value(next_obs)
-        buf.values[step], buf.actions[step], buf.logprobs[step] = value.flatten(), action, logprob
-        step_start = time.perf_counter()
-        next_obs, reward, terminations, truncations, infos = envs.step(torch.clamp(action, *bounds))
-        env_time += time.perf_counter() - step_start
-        next_obs, terminations, truncations = next_obs.to(device), terminations.to(device), truncations.to(device)
-        next_done = (terminations | truncations).float()
-        buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
-        if "final_info" in infos:
-            stats.add(infos)
-            bootstrap = infos["_final_info"].to(device)
-            if args.bootstrap_at_done == "truncated":
-                bootstrap = bootstrap & ~terminations
-            with torch.no_grad():
-                final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
-            buf.final_values[step] = torch.where(bootstrap, final_value, 0.0)
-    return next_obs, next_done, stats, env_time
+            buf.actions[step, group] = agent.get_action(next_obs[group])
+        envs.send(i, torch.clamp(buf.actions[step, group], *bounds))
+
+    for i in range(len(envs.groups)):
+        act(0, i)
+    for step in range(args.num_steps):
+        for i, group in enumerate(envs.groups):
+            wait_start = time.perf_counter()
+            obs, reward, terminations, truncations, infos = envs.recv(i)
+            wait_time += time.perf_counter() - wait_start
+            terminations = terminations.to(device)
+            next_obs[group], next_done[group] = obs.to(device), (terminations | truncations.to(device)).float()
+            buf.rewards[step, group] = reward.to(device).view(-1) * args.reward_scale
+            if "final_info" in infos:
+                stats.add(infos)
+                bootstrap = infos["_final_info"].to(device)
+                if args.bootstrap_at_done == "truncated":
+                    bootstrap = bootstrap & ~terminations
+                with torch.no_grad():
+                    final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
+                buf.final_values[step, group] = torch.where(bootstrap, final_value, 0.0)
+            if step + 1 < args.num_steps:
+                act(step + 1, i)
+    with torch.no_grad():
+        _, logprobs, _, values = agent.get_action_and_value(buf.obs.flatten(0, 1), buf.actions.flatten(0, 1))
+    buf.logprobs.copy_(logprobs.view_as(buf.logprobs))
+    buf.values.copy_(values.view_as(buf.values))
+    return next_obs, next_done, stats, wait_time
 
 
 # ------------------------------------------------------------------------------------------------------------------ GAE
@@ -955,7 +1022,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
                 rollout_start = time.time()
                 agent.eval()
-                next_obs, next_done, episode_stats, env_time = collect_rollout(agent, envs, buf, next_obs, next_done, args,
+                next_obs, next_done, episode_stats, wait_time = collect_rollout(agent, envs, buf, next_obs, next_done, args,
                                                                                bounds, device)
                 with torch.no_grad():
                     next_value = agent.get_value(next_obs).view(-1)
@@ -981,7 +1048,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 log_scalars(writer, "train", episode_stats.means(), global_step)
                 log_scalars(writer, "losses", losses, global_step)
                 log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_step_time=env_time,
+                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_wait_time=wait_time,
                                                  update_time=update_time), global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
                 print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "

@@ -1,19 +1,20 @@
 """Raw simulator throughput against ppo.py's training throughput, for the same task, envs and wrappers.
 
 Raw: random actions through the training envs exactly as ppo.py builds them (same backend, num_envs, wrappers and
-reconfiguration). Training: ppo.py itself (rollout + update + the periodic evaluation; start-up excluded), read from
-the charts/SPS it logs.
+reconfiguration), stepped with all CPU workers together (envs.step: what gymnasium's AsyncVectorEnv does, and the
+figure the ratio divides by) and, in alternating chunks of the same run, each worker as soon as its own step is back
+(how ppo.py's rollout steps them: the ceiling for the trainer). Training: ppo.py itself (rollout + update + the
+periodic evaluation; start-up excluded), read from the charts/SPS it logs. The default 80,000 training steps (50
+iterations of the CPU preset) evaluate 3 times, near the share of evaluation in a full run.
 
-    python benchmarks/throughput.py --env-id PushCube-v1 [--repeats 2] [--raw-steps 8000] [--train-steps 32000] [-- ppo.py flags]
+    python benchmarks/throughput.py --env-id PushCube-v1 [--repeats 2] [--raw-steps 16000] [--train-steps 80000] [-- ppo.py flags]
 
-A shared machine's speed drifts by ±20% over minutes, so each training run is bracketed by raw measurements (raw,
-train, raw, train, ..., raw) and every ratio divides by the mean of the raw figures on either side of it. The
-training time is also split, from the times ppo.py logs, into simulating (inside envs.step), policy inference and
-buffers, update, and the rest (evaluation, logging). Simulating under the policy's actions can be slower than under
-random ones: a policy that touches the cube makes contacts for PhysX to solve. So the script also prints the
-trainer's efficiency: training SPS over the simulator's SPS under the same run's actions, 1.0 for a trainer that costs
-nothing beyond the simulation.
-"""
+A shared machine's speed drifts by ±20-40% over minutes, so each training run is bracketed by raw measurements (raw,
+train, raw, train, ..., raw) and every ratio divides by the mean of the raw figures on either side of it. Printed per
+run: the ratio (training SPS / raw SPS with the workers stepped together), the trainer's efficiency (training SPS / raw
+SPS with each worker stepped on its own: 1.0 for a trainer that costs nothing beyond the simulation), and the
+training time split, from the times ppo.py logs, into the rollout (and within it the time spent waiting for the envs),
+the update, and the rest (evaluation, logging)."""
 
 import argparse
 import statistics
@@ -31,7 +32,10 @@ import ppo  # noqa: E402
 from summarize import load_scalars  # noqa: E402  (beside this script, as in plot.py)
 
 
-def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, int]:
+def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, float, int]:
+    """Random actions through the training envs, stepped two ways in alternating chunks (so that drift cancels): all
+    workers together (envs.step, as gymnasium's AsyncVectorEnv steps them) and each worker as soon as its own step is
+    back (as ppo.py's rollout steps them). Returns both SPS and num_envs."""
     import tyro
 
     args = tyro.cli(ppo.Args, args=["--env-id", env_id, *ppo_flags])
@@ -41,16 +45,28 @@ def raw_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, int]:
     envs = ppo.make_envs(args, backend, args.num_envs, for_eval=False)
     low, high = ppo.action_bounds(envs, "cpu" if backend == "cpu" else "cuda")
     envs.reset(seed=args.seed)
-    act = lambda: low + (high - low) * torch.rand((args.num_envs,) + low.shape, device=low.device)  # noqa: E731
+    act = lambda n: low + (high - low) * torch.rand((n,) + low.shape, device=low.device)  # noqa: E731
     for _ in range(20):  # warm-up
-        envs.step(act())
-    n = max(1, steps // args.num_envs)
-    start = time.perf_counter()
-    for _ in range(n):
-        envs.step(act())
-    elapsed = time.perf_counter() - start
+        envs.step(act(args.num_envs))
+    chunk, chunks = 100, max(1, steps // args.num_envs // 200)
+    together = per_worker = 0.0
+    for _ in range(chunks):
+        start = time.perf_counter()
+        for _ in range(chunk):
+            envs.step(act(args.num_envs))
+        together += time.perf_counter() - start
+        start = time.perf_counter()
+        for i, group in enumerate(envs.groups):
+            envs.send(i, act(group.stop - group.start))
+        for t in range(chunk):
+            for i, group in enumerate(envs.groups):
+                envs.recv(i)
+                if t + 1 < chunk:
+                    envs.send(i, act(group.stop - group.start))
+        per_worker += time.perf_counter() - start
     envs.close()
-    return n * args.num_envs / elapsed, args.num_envs
+    n = chunks * chunk * args.num_envs
+    return n / together, n / per_worker, args.num_envs
 
 
 def train_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, dict]:
@@ -65,33 +81,34 @@ def train_sps(env_id: str, ppo_flags: list[str], steps: int) -> tuple[float, dic
         scalars = load_scalars(run)
         sps = scalars["charts/SPS"][-1]
         total = sps.step / sps.value
-        rollout, sim, update = (sum(e.value for e in scalars[f"time/{k}_time"]) for k in ("rollout", "env_step", "update"))
-        return sps.value, dict(sim=sim / total, inference=(rollout - sim) / total, update=update / total,
-                               other=1 - (rollout + update) / total, policy_sim_sps=sps.step / sim)
+        rollout, wait, update = (sum(e.value for e in scalars[f"time/{k}_time"]) for k in ("rollout", "env_wait", "update"))
+        return sps.value, dict(wait=wait / total, inference=(rollout - wait) / total, update=update / total,
+                               other=1 - (rollout + update) / total)
 
 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="PushCube-v1")
-    parser.add_argument("--raw-steps", type=int, default=8000, help="env steps (all envs) per raw measurement")
-    parser.add_argument("--train-steps", type=int, default=32000, help="--total-timesteps of each training run")
+    parser.add_argument("--raw-steps", type=int, default=16000, help="env steps (all envs, both ways) per raw measurement")
+    parser.add_argument("--train-steps", type=int, default=80000, help="--total-timesteps of each training run")
     parser.add_argument("--repeats", type=int, default=2, help="training runs, each bracketed by raw measurements")
     parser.add_argument("ppo_flags", nargs="*", help="extra ppo.py flags for both measurements (after --)")
     args = parser.parse_args()
-    raw, num_envs = raw_sps(args.env_id, args.ppo_flags, args.raw_steps)
-    ratios = []
+    raw, raw_pipelined, num_envs = raw_sps(args.env_id, args.ppo_flags, args.raw_steps)
+    ratios, efficiencies = [], []
     for _ in range(args.repeats):
         train, shares = train_sps(args.env_id, args.ppo_flags, args.train_steps)
-        raw_after, _ = raw_sps(args.env_id, args.ppo_flags, args.raw_steps)
+        raw_after, raw_pipelined_after, _ = raw_sps(args.env_id, args.ppo_flags, args.raw_steps)
         ratios.append(train / ((raw + raw_after) / 2))
-        print(f"{args.env_id}, {num_envs} envs: raw simulator {raw:.0f} then {raw_after:.0f} SPS, ppo.py training "
-              f"{train:.0f} SPS, ratio {ratios[-1]:.2f}. Training time: simulating {shares['sim']:.0%} (at "
-              f"{shares['policy_sim_sps']:.0f} SPS under the policy's actions), policy inference and buffers "
-              f"{shares['inference']:.0%}, update {shares['update']:.0%}, evaluation and the rest {shares['other']:.0%}; "
-              f"trainer efficiency {shares['sim']:.2f}", flush=True)
-        raw = raw_after
+        efficiencies.append(train / ((raw_pipelined + raw_pipelined_after) / 2))
+        print(f"{args.env_id}, {num_envs} envs: raw simulator {raw:.0f} then {raw_after:.0f} SPS with all workers stepped "
+              f"together ({raw_pipelined:.0f} then {raw_pipelined_after:.0f} with each stepped on its own), ppo.py "
+              f"training {train:.0f} SPS: ratio {ratios[-1]:.2f}, trainer efficiency {efficiencies[-1]:.2f}. Training "
+              f"time: rollout {shares['wait'] + shares['inference']:.0%} (waiting for the envs {shares['wait']:.0%}), "
+              f"update {shares['update']:.0%}, evaluation and the rest {shares['other']:.0%}", flush=True)
+        raw, raw_pipelined = raw_after, raw_pipelined_after
     print(f"{args.env_id}: ratio {statistics.median(ratios):.2f} (median of {len(ratios)}: "
-          f"{', '.join(f'{r:.2f}' for r in ratios)})")
+          f"{', '.join(f'{r:.2f}' for r in ratios)}), trainer efficiency {statistics.median(efficiencies):.2f}")
 
 
 if __name__ == "__main__":

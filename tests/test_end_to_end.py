@@ -47,12 +47,12 @@ def test_tensorboard_holds_the_metrics(trained):
 
 
 def test_time_split_is_consistent(trained):
-    """The simulator's share of each rollout is positive and no larger than the rollout (benchmarks/throughput.py
+    """The time each rollout waited for the envs is positive and no larger than the rollout (benchmarks/throughput.py
     splits the training time with these)."""
     scalars = read_scalars(trained.run_dir)
-    rollout, sim = scalars["time/rollout_time"], scalars["time/env_step_time"]
-    assert [s for s, _ in rollout] == [s for s, _ in sim] and len(sim) == 2
-    assert all(0 < t_sim <= t_rollout for (_, t_rollout), (_, t_sim) in zip(rollout, sim))
+    rollout, wait = scalars["time/rollout_time"], scalars["time/env_wait_time"]
+    assert [s for s, _ in rollout] == [s for s, _ in wait] and len(wait) == 2
+    assert all(0 < t_wait <= t_rollout for (_, t_rollout), (_, t_wait) in zip(rollout, wait))
 
 
 def test_no_gymnasium_mask_keys_logged_as_metrics(trained_multi):

@@ -42,22 +42,52 @@ def test_merge_batch_infos_without_an_ended_episode_is_empty():
     assert ppo.merge_batch_infos(batches, np.zeros((3, 2, 4), dtype=np.float32)) == {}
 
 
-def _episode(env_workers: int, steps: int):
-    """Seeded reset and `steps` fixed random actions through 4 PushCube-v1 CPU envs in `env_workers` processes."""
+def _episode(env_workers: int, steps: int, each_worker_on_its_own: bool = False):
+    """Seeded reset and `steps` fixed random actions through 4 PushCube-v1 CPU envs in `env_workers` processes, with
+    envs.step or, as the rollout does, each worker sent its next actions as soon as its own step is back."""
     args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, env_workers=env_workers,
                                               capture_video=False), cuda_available=False)
     envs = ppo.make_envs(args, backend, args.num_envs, for_eval=False)
     try:
-        assert envs.num_envs == 4 and envs.env.num_envs == env_workers
+        assert envs.num_envs == 4 and envs.env.num_envs == env_workers == len(envs.groups)
         obs, _ = envs.reset(seed=11)
         actions = torch.rand((steps, 4) + envs.single_action_space.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
         trace = [obs]
+        if each_worker_on_its_own:
+            for i, group in enumerate(envs.groups):
+                envs.send(i, actions[0, group])
         for t in range(steps):
-            obs, reward, term, trunc, info = envs.step(actions[t])
+            if each_worker_on_its_own:
+                parts = []
+                for i, group in enumerate(envs.groups):
+                    parts.append(envs.recv(i))
+                    if t + 1 < steps:
+                        envs.send(i, actions[t + 1, group])
+                obs, reward, term, trunc = (torch.cat(x) for x in list(zip(*parts))[:4])
+                infos = [info for *_, info in parts]
+                info = {k: torch.cat([x[k] for x in infos]) for k in ("final_observation", "_final_info")} if infos[0] else {}
+                if infos[0]:
+                    info["final_info"] = {"episode": {k: torch.cat([x["final_info"]["episode"][k] for x in infos])
+                                                      for k in infos[0]["final_info"]["episode"]}}
+            else:
+                obs, reward, term, trunc, info = envs.step(actions[t])
             trace += [obs, reward, term, trunc]
         return trace, info, envs.max_episode_steps, envs.single_observation_space
     finally:
         envs.close()
+
+
+def test_stepping_each_worker_on_its_own_matches_stepping_them_together():
+    """send(i)/recv(i), staggered as the rollout staggers them, give exactly what envs.step gives: the same
+    observations, rewards, episode ends and, at the episode's end, final observations and metrics."""
+    together, info_together, _, _ = _episode(env_workers=2, steps=50)
+    staggered, info_staggered, _, _ = _episode(env_workers=2, steps=50, each_worker_on_its_own=True)
+    for i, (a, b) in enumerate(zip(together, staggered, strict=True)):
+        assert torch.equal(a, b), i
+    assert info_together["_final_info"].all() and torch.equal(info_together["_final_info"], info_staggered["_final_info"])
+    assert torch.equal(info_together["final_observation"], info_staggered["final_observation"])
+    for k, v in info_together["final_info"]["episode"].items():
+        assert torch.equal(v, info_staggered["final_info"]["episode"][k]), k
 
 
 def test_batched_env_workers_match_one_process_per_env():
