@@ -139,6 +139,7 @@ class Args:
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_envs: cpu_default_num_envs()
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # stop after the iteration: Ctrl-C, kill, Slurm's preemption notice
 
 
 def fail(message: str):
@@ -298,7 +299,8 @@ class EnvBatch(gym.Env):
 
         in_trainer = mp.parent_process() is None  # AsyncVectorEnv's copy in the trainer only reads the spaces
         if not in_trainer:
-            signal.signal(signal.SIGINT, signal.SIG_IGN)  # Ctrl-C reaches the whole process group; the trainer handles it
+            for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops us
+                signal.signal(signum, signal.SIG_IGN)
             torch.set_num_threads(1)  # the other workers have the other cores
             torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
         self.envs = gym.vector.SyncVectorEnv(env_fns[:1] if in_trainer else env_fns,
@@ -443,7 +445,10 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
 
     def close(self, **kwargs):
         if not (self.failed or self.pending or self.env._state.value != "default"):
-            return self.env.close()
+            try:
+                return self.env.close()
+            except (EOFError, OSError):
+                pass  # a worker was killed from outside since its last step
         # a failed or interrupted call leaves AsyncVectorEnv waiting on dead or busy workers: terminate them instead
         for process in self.env.processes:
             if process.is_alive():
@@ -475,19 +480,22 @@ class OneGroup(gym.vector.VectorWrapper):
 
 def start_fork_server():
     """Starts multiprocessing's fork server with ManiSkill imported, so that each env worker is forked with it instead
-    of importing it again (1.8 s each), and starts it and the resource tracker with SIGINT ignored, which they keep
-    across exec and pass on to every env worker: a Ctrl-C (sent to the whole process group) while the fork server
-    imports would otherwise kill it with a traceback. The trainer keeps its own handler."""
+    of importing it again (1.8 s each), and starts it and the resource tracker with SIGINT and SIGTERM ignored, which
+    they keep across exec and pass on to every env worker: a Ctrl-C (sent to the whole process group) while the fork
+    server imports would otherwise kill it with a traceback, and a SIGTERM to every process (Slurm, `timeout`) would
+    kill the workers of the iteration the trainer is finishing. The trainer keeps its own handlers, and stops the rest
+    (they also exit when it dies: their pipes close)."""
     import multiprocessing.forkserver
     import multiprocessing.resource_tracker
 
     multiprocessing.set_forkserver_preload(["__main__", "mani_skill.envs"])
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in STOP_SIGNALS}
     try:
         multiprocessing.resource_tracker.ensure_running()
         multiprocessing.forkserver.ensure_running()
     finally:
-        signal.signal(signal.SIGINT, previous)
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)
 
 
 def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
@@ -831,7 +839,7 @@ class StopSignals:
 
     def __enter__(self):
         self.signum = None
-        self.previous = {sig: signal.signal(sig, self._handle) for sig in (signal.SIGINT, signal.SIGTERM)}
+        self.previous = {sig: signal.signal(sig, self._handle) for sig in STOP_SIGNALS}
         return self
 
     def _handle(self, signum, frame):

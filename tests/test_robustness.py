@@ -324,6 +324,22 @@ def test_sigterm_leaves_no_env_worker_behind(extended_then_sigterm):
     assert_no_survivors(extended_then_sigterm)
 
 
+def test_sigterm_to_the_process_group_stops_after_the_iteration(tmp_path):
+    """SIGTERM to every process of the run, as Slurm sends at preemption and `timeout` does: the env workers ignore it
+    (the trainer stops them), so the iteration in flight completes and is saved, and nothing outlives the run."""
+
+    def sigterm_all(live: LiveRun):
+        live.wait_for("iter 2/", timeout=180)
+        workers = num_worker_processes(live)
+        os.killpg(live.proc.pid, signal.SIGTERM)
+        return len(workers)
+
+    stopped = stopped_run(tmp_path, LONG_ARGS, sigterm_all)
+    assert_clean_stop(stopped, 143, "stopped by SIGTERM")
+    assert stopped.completed >= 2 and stopped.last_ckpt["iteration"] == stopped.completed
+    assert_no_survivors(stopped)
+
+
 def test_ctrl_c_during_the_checks_before_the_envs_stops_cleanly(tmp_path):
     """Ctrl-C while check_env_id imports ManiSkill (SAPIEN's library is loading) or check_vulkan probes the device."""
     live = LiveRun(LONG_ARGS, tmp_path)
