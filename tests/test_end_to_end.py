@@ -47,8 +47,7 @@ def test_tensorboard_holds_the_metrics(trained):
 
 
 def test_time_split_is_consistent(trained):
-    """The time each rollout waited for the envs is positive and no larger than the rollout (benchmarks/throughput.py
-    splits the training time with these)."""
+    """The time each rollout waited for the envs is positive and no larger than the rollout."""
     scalars = read_scalars(trained.run_dir)
     rollout, wait = scalars["time/rollout_time"], scalars["time/env_wait_time"]
     assert [s for s, _ in rollout] == [s for s, _ in wait] and len(wait) == 2
