@@ -388,9 +388,8 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
     def step(self, actions):
         for i, group in enumerate(self.groups):
             self.send(i, actions[group])
-        steps = [self._recv_numpy(i) for i in range(len(self.groups))]
-        obs, reward, terminated, truncated = (np.stack(x) for x in list(zip(*steps))[:4])
-        return self._as_torch(obs, reward, terminated, truncated, [batch for *_, batch in steps])
+        *arrays, batches = zip(*(self._recv_numpy(i) for i in range(len(self.groups))))
+        return self._as_torch(*(np.stack(x) for x in arrays), list(batches))
 
     # AsyncVectorEnv steps all its workers at once; these are its step_async and step_wait for one worker, over the same
     # pipe protocol: ("step", actions) goes out, ((None, rewards, terminated, truncated, info), True) comes back, with
