@@ -60,7 +60,8 @@ class Args:
     """continue the run of this checkpoint: its run directory, args, step, optimizer, LR schedule and RNG states;
     flags given now that differ from their defaults override its args (e.g. a larger --total-timesteps)"""
     env_worker_timeout: float = 300.0
-    """seconds a CPU env worker process may take to answer before it counts as hung"""
+    """seconds a CPU env worker process may take to answer (a reset, a step, a whole rollout of --num-steps steps)
+    before it counts as hung"""
 
     env_id: str = "PickCube-v1"
     """the ManiSkill task id"""
@@ -292,7 +293,8 @@ class EnvBatch(gym.Env):
     """One worker process's share of the CPU envs, stepped one after another (a SyncVectorEnv that resets an episode in
     the step that ends it), seen by AsyncVectorEnv as one env with batched spaces. One process per core steps 16 envs
     on 2 cores 30-40% faster than one process per env, which spend the difference switching between processes. A step's
-    info is one object, `info["batch"]`: the env indices whose episodes ended, their final observations and metrics."""
+    info is one object, `info["batch"]`: the env indices whose episodes ended, their final observations and metrics.
+    `rollout` and `evaluate` run a whole rollout or evaluation in the worker (CPUVectorEnv's)."""
 
     def __init__(self, env_fns, torch_seed: int):
         from mani_skill.utils.gym_utils import find_max_episode_steps_value
@@ -303,6 +305,7 @@ class EnvBatch(gym.Env):
                 signal.signal(signum, signal.SIG_IGN)
             torch.set_num_threads(1)  # the other workers have the other cores
             torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
+            torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
         self.envs = gym.vector.SyncVectorEnv(env_fns[:1] if in_trainer else env_fns,
                                              autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.single_observation_space = self.envs.single_observation_space
@@ -311,6 +314,7 @@ class EnvBatch(gym.Env):
         self.action_space = gym.vector.utils.batch_space(self.single_action_space, len(env_fns))
         self.metadata, self.render_mode = self.envs.metadata, self.envs.render_mode
         self.max_episode_steps = find_max_episode_steps_value(self.envs.envs[0])
+        self.agent = None  # the worker's copy of the policy, made at its first rollout
 
     def reset(self, *, seed=None, options=None):
         obs, _ = self.envs.reset(seed=seed, options=options)  # env j gets seed + j
@@ -325,6 +329,32 @@ class EnvBatch(gym.Env):
             batch.final_obs[ended] = np.stack(info["final_obs"][ended])
             batch.episode = {k: v for k, v in info["final_info"]["episode"].items() if not k.startswith("_")}
         return obs, reward, terminated, truncated, dict(batch=batch)
+
+    # The worker's side of CPUVectorEnv.rollout and .evaluate. What goes back is numpy arrays and floats: tensors would
+    # travel through the pipe as shared memory that outlives the call.
+    def load_policy(self, agent_state: dict) -> "Agent":
+        if self.agent is None:
+            self.agent = Agent(self)
+        self.agent.load_state_dict({k: torch.from_numpy(v) for k, v in agent_state.items()})
+        return self.agent
+
+    def rollout(self, agent_state: dict, next_obs: np.ndarray, next_done: np.ndarray, args: "Args", seed: int):
+        """collect_rollout over this worker's envs with a copy of the trainer's policy: the buffer's fields, the state
+        to continue from, the episode stats' sums and count, the seconds spent stepping."""
+        self.load_policy(agent_state)  # first: making the worker's copy draws from the RNG
+        torch.manual_seed(seed)  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
+        cpu = torch.device("cpu")
+        buf = Rollout.empty(args.num_steps, len(next_obs), self.single_observation_space.shape,
+                            self.single_action_space.shape, cpu)
+        next_obs, next_done, stats, step_time = collect_rollout(
+            self.agent, WorkerEnvs(self), buf, torch.from_numpy(next_obs), torch.from_numpy(next_done), args,
+            action_bounds(self, cpu), cpu)
+        parts = {f.name: getattr(buf, f.name).numpy() for f in fields(buf)}
+        sums = {k: float(v) for k, v in stats.sums.items()}
+        return parts, next_obs.numpy(), next_done.numpy(), sums, int(stats.count), step_time
+
+    def evaluate(self, agent_state: dict, num_eval_steps: int, seed: int) -> dict[str, float]:
+        return evaluate(self.load_policy(agent_state), WorkerEnvs(self), num_eval_steps, torch.device("cpu"), seed)
 
     def close(self):
         self.envs.close()
@@ -344,6 +374,30 @@ def merge_batch_infos(batches, obs: np.ndarray) -> dict:
                 _final_info=torch.from_numpy(np.concatenate([b.ended for b in batches])))
 
 
+def batches_as_torch(obs, reward, terminated, truncated, batches):
+    """(workers, envs per worker, ...) numpy arrays and the workers' EnvBatch infos as one flat batch of torch tensors,
+    as ManiSkillVectorEnv.step returns them."""
+    info = merge_batch_infos(batches, obs)
+    obs, terminated, truncated = (torch.from_numpy(x.reshape((-1,) + x.shape[2:])) for x in (obs, terminated, truncated))
+    return obs, torch.from_numpy(reward.reshape(-1).astype(np.float32)), terminated, truncated, info
+
+
+class WorkerEnvs:
+    """An EnvBatch as collect_rollout sees envs, inside its worker: torch in and out, ManiSkill's info layout."""
+
+    def __init__(self, batch: EnvBatch):
+        self.batch = batch
+        self.single_action_space = batch.single_action_space
+
+    def reset(self, seed: int):
+        obs, info = self.batch.reset(seed=seed)  # env j: seed + j
+        return torch.from_numpy(obs), info
+
+    def step(self, actions: torch.Tensor):
+        obs, reward, terminated, truncated, info = self.batch.step(actions.numpy())
+        return batches_as_torch(obs[None], reward[None], terminated[None], truncated[None], [info["batch"]])
+
+
 def env_worker_count(num_envs: int, max_workers: int) -> int:
     """The most worker processes, up to max_workers, that share num_envs evenly (each AsyncVectorEnv worker's batch
     has one shape)."""
@@ -357,10 +411,9 @@ class EnvWorkerError(RuntimeError):
 class CPUVectorEnv(gym.vector.VectorWrapper):
     """An AsyncVectorEnv of EnvBatch workers, seen exactly as ManiSkillVectorEnv is seen on GPU: one flat batch of torch
     tensors, and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask.
-    Beyond step(), each worker can be stepped on its own: send(i, actions) starts worker i on the actions of its envs
-    (`groups[i]`, a slice of the batch) and recv(i) returns that step, so the rollout need not wait for the slowest
-    worker at every step. A worker that dies, hangs past `timeout` seconds or raises becomes one EnvWorkerError naming
-    its index."""
+    `rollout` and `evaluate` have every worker run a whole rollout or evaluation on its own envs (`groups[i]`, a slice
+    of the batch). A worker that dies, hangs past `timeout` seconds for one answer or raises becomes one EnvWorkerError
+    naming its index."""
 
     def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int], timeout: float):
         super().__init__(env)
@@ -387,25 +440,56 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
 
     def step(self, actions):
         for i, group in enumerate(self.groups):
-            self.send(i, actions[group])
-        *arrays, batches = zip(*(self._recv_numpy(i) for i in range(len(self.groups))))
-        return self._as_torch(*(np.stack(x) for x in arrays), list(batches))
+            self._send(i, ("step", actions[group].cpu().numpy()))
+        _, reward, terminated, truncated, infos = zip(*(self._recv(i) for i in range(len(self.groups))))
+        obs = np.stack([np.array(self.env.observations[i]) for i in range(len(self.groups))])  # shared memory
+        return batches_as_torch(obs, *(np.stack(x) for x in (reward, terminated, truncated)),
+                                [info["batch"] for info in infos])
 
-    # AsyncVectorEnv steps all its workers at once; these are its step_async and step_wait for one worker, over the same
-    # pipe protocol: ("step", actions) goes out, ((None, rewards, terminated, truncated, info), True) comes back, with
-    # the observations written to the worker's slot of the shared memory.
-    def send(self, i: int, actions: torch.Tensor):
+    def rollout(self, agent, buf, next_obs, next_done, args):
+        """collect_rollout in every worker at once, each over its own envs with a copy of the policy, into `buf`. Only
+        the policy's weights go out and the experience comes back: stepping the workers from the trainer cost it ~1.2
+        ms of pipe and Python work per worker step, taken from the cores the simulation needs. The seeds come from the
+        trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
+        state, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
+        results = self._call_each("rollout", lambda i, group: (state, next_obs[group].cpu().numpy(),
+                                                                next_done[group].cpu().numpy(), args, seeds[i]))
+        next_obs, next_done, stats = next_obs.clone(), next_done.clone(), EpisodeStats()
+        for group, (parts, obs, done, sums, count, _) in zip(self.groups, results):
+            for name, value in parts.items():
+                getattr(buf, name)[:, group] = torch.from_numpy(value)
+            next_obs[group], next_done[group] = torch.from_numpy(obs), torch.from_numpy(done)
+            for k, v in sums.items():
+                stats.sums[k] += v
+            stats.count += count
+        return next_obs, next_done, stats, float(np.mean([step_time for *_, step_time in results]))
+
+    def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
+        """evaluate() in every worker at once, over its own envs (env i reset with seed + i); the means over all their
+        episodes."""
+        state = policy_state(agent)
+        results = self._call_each("evaluate", lambda i, group: (state, num_eval_steps, seed + group.start))
+        total = sum(r["num_episodes"] for r in results)
+        keys = {k for r in results for k in r if k != "num_episodes"}
+        means = {k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys}
+        return dict(means, num_episodes=total)
+
+    def _call_each(self, method: str, args_of) -> list:
+        """EnvBatch.`method`(*args_of(i, group)) in each worker i at once; their results."""
+        for i, group in enumerate(self.groups):
+            self._send(i, ("_call", (method, args_of(i, group), {})))
+        return [self._recv(i) for i in range(len(self.groups))]
+
+    # AsyncVectorEnv's step_async/step_wait and call_async/call_wait for one worker, over the same pipe protocol: a
+    # (command, data) goes out, (result, True) comes back, or (None, False) with the exception in error_queue.
+    def _send(self, i: int, message):
         try:
-            self.env.parent_pipes[i].send(("step", actions.cpu().numpy()))
+            self.env.parent_pipes[i].send(message)
         except Exception as e:
             raise self._failure(e, i) from None
         self.pending.add(i)
 
-    def recv(self, i: int):
-        obs, reward, terminated, truncated, batch = self._recv_numpy(i)
-        return self._as_torch(obs[None], reward[None], terminated[None], truncated[None], [batch])
-
-    def _recv_numpy(self, i: int):
+    def _recv(self, i: int):
         pipe = self.env.parent_pipes[i]
         try:
             if not pipe.poll(self.timeout):
@@ -417,14 +501,7 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
                 raise exctype(value)
         except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
             raise self._failure(e, i) from None
-        _, reward, terminated, truncated, info = result
-        return np.array(self.env.observations[i]), reward, terminated, truncated, info["batch"]
-
-    def _as_torch(self, obs, reward, terminated, truncated, batches):
-        """(workers, envs per worker, ...) numpy arrays and the workers' EnvBatch infos as one flat batch."""
-        info = merge_batch_infos(batches, obs)
-        obs, terminated, truncated = (torch.from_numpy(x.reshape((-1,) + x.shape[2:])) for x in (obs, terminated, truncated))
-        return obs, torch.from_numpy(reward.reshape(-1).astype(np.float32)), terminated, truncated, info
+        return result
 
     def _failure(self, error: Exception, worker: Optional[int]) -> EnvWorkerError:
         self.failed = True
@@ -460,21 +537,6 @@ class CPUVectorEnv(gym.vector.VectorWrapper):
             pass  # the pipes of terminated workers are already gone
         finally:
             self.env.closed = True
-
-
-class OneGroup(gym.vector.VectorWrapper):
-    """In-process envs (GPU, or a single CPU env) with CPUVectorEnv's per-worker interface: all envs are one group,
-    which send() hands its actions and recv() steps."""
-
-    def __init__(self, env: gym.vector.VectorEnv, max_episode_steps: Optional[int]):
-        super().__init__(env)
-        self.groups, self.max_episode_steps, self.actions = [slice(0, env.num_envs)], max_episode_steps, None
-
-    def send(self, i: int, actions: torch.Tensor):
-        self.actions = actions
-
-    def recv(self, i: int):
-        return self.env.step(self.actions)
 
 
 def start_fork_server():
@@ -520,9 +582,9 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
         if backend == "gpu" or num_envs == 1:
             env = make_maniskill_env(args.env_id, num_envs, "physx_cuda" if backend == "gpu" else "physx_cpu",
                                      env_kwargs, video_dir, **video)
-            max_steps = find_max_episode_steps_value(env)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
-            return OneGroup(envs, max_steps)
+            envs.max_episode_steps = find_max_episode_steps_value(env)  # as CPUVectorEnv has it
+            return envs
         max_workers = args.env_workers or len(os.sched_getaffinity(0))
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
@@ -588,46 +650,37 @@ class EpisodeStats:
 
 def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
     """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
-    the seconds spent waiting for the envs. Each group of envs (a CPU worker process; in-process envs are one group)
-    gets its next actions as soon as its own step is back, while the other groups still simulate: waiting for every
-    worker at every step left a core idle 10-20% of the time on 2 cores. The policy does not change during the rollout,
-    so the values and log-probabilities are computed afterwards, for the whole rollout at once."""
-    stats, wait_time = EpisodeStats(), 0.0
+    the seconds spent stepping the envs. CPU env workers (CPUVectorEnv) each run this same function on their own envs
+    with a copy of the policy. The policy does not change during the rollout, so the values and log-probabilities are
+    computed afterwards, for the whole rollout at once: each step runs the actor only."""
+    if isinstance(envs, CPUVectorEnv):
+        return envs.rollout(agent, buf, next_obs, next_done, args)
+    stats, step_time = EpisodeStats(), 0.0
     next_obs, next_done = next_obs.clone(), next_done.clone()
     buf.final_values.zero_()
-
-    def act(step: int, i: int):
-        group = envs.groups[i]
-        buf.obs[step, group], buf.dones[step, group] = next_obs[group], next_done[group]
-        with torch.no_grad():
-            buf.actions[step, group] = agent.get_action(next_obs[group])
-        envs.send(i, torch.clamp(buf.actions[step, group], *bounds))
-
-    for i in range(len(envs.groups)):
-        act(0, i)
     for step in range(args.num_steps):
-        for i, group in enumerate(envs.groups):
-            wait_start = time.perf_counter()
-            obs, reward, terminations, truncations, infos = envs.recv(i)
-            wait_time += time.perf_counter() - wait_start
-            terminations = terminations.to(device)
-            next_obs[group], next_done[group] = obs.to(device), (terminations | truncations.to(device)).float()
-            buf.rewards[step, group] = reward.to(device).view(-1) * args.reward_scale
-            if "final_info" in infos:
-                stats.add(infos)
-                bootstrap = infos["_final_info"].to(device)
-                if args.bootstrap_at_done == "truncated":
-                    bootstrap = bootstrap & ~terminations
-                with torch.no_grad():
-                    final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
-                buf.final_values[step, group] = torch.where(bootstrap, final_value, 0.0)
-            if step + 1 < args.num_steps:
-                act(step + 1, i)
+        buf.obs[step], buf.dones[step] = next_obs, next_done
+        with torch.no_grad():
+            buf.actions[step] = agent.get_action(next_obs)
+        step_start = time.perf_counter()
+        obs, reward, terminations, truncations, infos = envs.step(torch.clamp(buf.actions[step], *bounds))
+        step_time += time.perf_counter() - step_start
+        terminations = terminations.to(device)
+        next_obs, next_done = obs.to(device), (terminations | truncations.to(device)).float()
+        buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
+        if "final_info" in infos:
+            stats.add(infos)
+            bootstrap = infos["_final_info"].to(device)
+            if args.bootstrap_at_done == "truncated":
+                bootstrap = bootstrap & ~terminations
+            with torch.no_grad():
+                final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
+            buf.final_values[step] = torch.where(bootstrap, final_value, 0.0)
     with torch.no_grad():
         _, logprobs, _, values = agent.get_action_and_value(buf.obs.flatten(0, 1), buf.actions.flatten(0, 1))
     buf.logprobs.copy_(logprobs.view_as(buf.logprobs))
     buf.values.copy_(values.view_as(buf.values))
-    return next_obs, next_done, stats, wait_time
+    return next_obs, next_done, stats, step_time
 
 
 # ------------------------------------------------------------------------------------------------------------------ GAE
@@ -718,10 +771,14 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
 
 
 # ----------------------------------------------------------------------------------------------------------- Evaluation
-def evaluate(agent, eval_envs, num_eval_steps: int, device) -> dict[str, float]:
-    """Runs the deterministic policy (the Gaussian's mean) for num_eval_steps; means over the episodes that finished."""
+def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[str, float]:
+    """Runs the deterministic policy (the Gaussian's mean) for num_eval_steps from a reset seeded with `seed`, so that
+    an evaluation reproduces; means over the episodes that finished. CPU env workers each run this same function on
+    their own envs with a copy of the policy."""
+    if isinstance(eval_envs, CPUVectorEnv):
+        return eval_envs.evaluate(agent, num_eval_steps, seed)
     bounds = action_bounds(eval_envs, device)
-    obs, _ = eval_envs.reset()
+    obs, _ = eval_envs.reset(seed=seed)
     stats = EpisodeStats()
     for _ in range(num_eval_steps):
         with torch.no_grad():
@@ -731,6 +788,11 @@ def evaluate(agent, eval_envs, num_eval_steps: int, device) -> dict[str, float]:
     means = stats.means()
     means["num_episodes"] = int(stats.count)
     return means
+
+
+def policy_state(agent) -> dict[str, np.ndarray]:
+    """The agent's weights as numpy arrays, to send to the CPU env workers."""
+    return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
 
 
 def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
@@ -950,7 +1012,7 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     agent = Agent(eval_envs).to(device)
     load_agent(agent, ckpt, args.checkpoint, eval_envs)
     agent.eval()
-    metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
+    metrics = evaluate(agent, eval_envs, args.num_eval_steps, device, seed=args.seed)
     print(json.dumps(metrics, indent=2))
     out = Path(args.checkpoint).with_suffix(".eval.json")
     report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
@@ -989,7 +1051,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     buf = Rollout.empty(args.num_steps, args.num_envs, obs_shape, act_shape, device)
     bounds = action_bounds(envs, device)
     next_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
-    eval_envs.reset(seed=args.seed + global_step)
     next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
     eval_success, start_time, start_step, last_ckpt = float("nan"), time.time(), global_step, None
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
@@ -1006,7 +1067,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     def evaluate_and_checkpoint(name):
         nonlocal eval_success
         agent.eval()
-        metrics = evaluate(agent, eval_envs, args.num_eval_steps, device)
+        metrics = evaluate(agent, eval_envs, args.num_eval_steps, device, seed=args.seed + global_step)
         log_scalars(writer, "eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
         eval_success = metrics.get("success_once", float("nan"))
         if args.save_model:
@@ -1029,7 +1090,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
                 rollout_start = time.time()
                 agent.eval()
-                next_obs, next_done, episode_stats, wait_time = collect_rollout(agent, envs, buf, next_obs, next_done, args,
+                next_obs, next_done, episode_stats, step_time = collect_rollout(agent, envs, buf, next_obs, next_done, args,
                                                                                bounds, device)
                 with torch.no_grad():
                     next_value = agent.get_value(next_obs).view(-1)
@@ -1055,7 +1116,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 log_scalars(writer, "train", episode_stats.means(), global_step)
                 log_scalars(writer, "losses", losses, global_step)
                 log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_wait_time=wait_time,
+                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_step_time=step_time,
                                                  update_time=update_time), global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
                 print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "

@@ -47,11 +47,11 @@ def test_tensorboard_holds_the_metrics(trained):
 
 
 def test_time_split_is_consistent(trained):
-    """The time each rollout waited for the envs is positive and no larger than the rollout."""
+    """The time each rollout spent stepping the envs is positive and no larger than the rollout."""
     scalars = read_scalars(trained.run_dir)
-    rollout, wait = scalars["time/rollout_time"], scalars["time/env_wait_time"]
-    assert [s for s, _ in rollout] == [s for s, _ in wait] and len(wait) == 2
-    assert all(0 < t_wait <= t_rollout for (_, t_rollout), (_, t_wait) in zip(rollout, wait))
+    rollout, stepping = scalars["time/rollout_time"], scalars["time/env_step_time"]
+    assert [s for s, _ in rollout] == [s for s, _ in stepping] and len(stepping) == 2
+    assert all(0 < t_step <= t_rollout for (_, t_rollout), (_, t_step) in zip(rollout, stepping))
 
 
 def test_no_gymnasium_mask_keys_logged_as_metrics(trained_multi):
