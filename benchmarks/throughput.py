@@ -42,7 +42,8 @@ def main():
     args = tyro.cli(ppo.Args, args=["--env-id", opts.env_id, *opts.ppo_flags])
     args, backend = ppo.resolve_args(args, torch.cuda.is_available())
     device = torch.device("cuda" if backend == "gpu" else "cpu")
-    torch.distributions.Distribution.set_default_validate_args(False)  # as main() does
+    torch.manual_seed(args.seed)  # as main() does: the same policy and noise every time, so the figures repeat
+    torch.distributions.Distribution.set_default_validate_args(False)
     if backend == "cpu":
         torch.set_num_threads(1)
     envs = ppo.make_envs(args, backend, args.num_envs, for_eval=False)
