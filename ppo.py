@@ -562,7 +562,7 @@ def start_fork_server():
 def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
     """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs:
     worker processes, at most one per core, each stepping its share (CPUVectorEnv). Both return torch tensors in
-    ManiSkill's info layout and can step each group of envs on its own (send, recv): the training loop has one path."""
+    ManiSkill's info layout, and collect_rollout and evaluate run over either: the training loop has one path."""
     from mani_skill.utils.gym_utils import find_max_episode_steps_value
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
@@ -656,7 +656,6 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
     if isinstance(envs, CPUVectorEnv):
         return envs.rollout(agent, buf, next_obs, next_done, args)
     stats, step_time = EpisodeStats(), 0.0
-    next_obs, next_done = next_obs.clone(), next_done.clone()
     buf.final_values.zero_()
     for step in range(args.num_steps):
         buf.obs[step], buf.dones[step] = next_obs, next_done

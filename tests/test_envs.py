@@ -42,10 +42,12 @@ def test_merge_batch_infos_without_an_ended_episode_is_empty():
     assert ppo.merge_batch_infos(batches, np.zeros((3, 2, 4), dtype=np.float32)) == {}
 
 
-def make_pushcube(env_workers: int, **kwargs):
-    args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, env_workers=env_workers,
-                                              capture_video=False, **kwargs), cuda_available=False)
-    envs = ppo.make_envs(args, backend, args.num_envs, for_eval=False)
+def make_pushcube(env_workers: int, for_eval: bool = False, **kwargs):
+    """4 PushCube-v1 CPU envs (training or eval) in `env_workers` processes."""
+    args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, num_eval_envs=4,
+                                              env_workers=env_workers, capture_video=False, **kwargs),
+                                     cuda_available=False)
+    envs = ppo.make_envs(args, backend, 4, for_eval=for_eval)
     assert envs.num_envs == 4 and envs.env.num_envs == env_workers == len(envs.groups)
     return args, envs
 
@@ -151,9 +153,7 @@ def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):
 def test_evaluation_in_the_workers_matches_stepping_them_from_the_trainer():
     """evaluate() over CPU workers (each evaluating its own envs with a copy of the policy) gives the metrics that
     stepping the same envs with the same deterministic policy from the trainer gives, over every env's episode."""
-    args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_eval_envs=4, env_workers=2,
-                                              capture_video=False), cuda_available=False)
-    eval_envs = ppo.make_envs(args, backend, args.num_eval_envs, for_eval=True)
+    args, eval_envs = make_pushcube(2, for_eval=True)
     try:
         torch.manual_seed(0)
         agent = ppo.Agent(eval_envs)
