@@ -9,14 +9,18 @@ CleanRL-style: Args, Agent, environments, rollout, GAE, PPO update, evaluation, 
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
+import io
 import json
 import multiprocessing as mp
 import os
 import random
+import re
 import signal
 import sys
+import threading
 import time
 import warnings
 from collections import defaultdict
@@ -35,7 +39,7 @@ from torch.distributions.normal import Normal
 @dataclass
 class Args:
     exp_name: Optional[str] = None
-    """name of this experiment (default: the script's file name)"""
+    """name of the run: its directory is runs/{exp_name} (default: {env_id}__ppo__{seed}__{unix time})"""
     seed: int = 1
     """seed of the experiment: torch, numpy, python and the environments"""
     torch_deterministic: bool = True
@@ -54,11 +58,15 @@ class Args:
     """save a checkpoint at every evaluation and at the end, in runs/{run_name}"""
     evaluate: bool = False
     """only evaluate the policy of --checkpoint, print the metrics and write them as JSON beside it"""
+    save_trajectory: bool = True
+    """with --evaluate, save the evaluation episodes as a ManiSkill trajectory (trajectory.h5 + .json) in test_videos/
+    beside the checkpoint, as demonstrations"""
     checkpoint: Optional[str] = None
-    """path to a checkpoint (.pt) to start training or evaluation from (a new run, with fresh step counts)"""
+    """path to a checkpoint (.pt) whose weights start training or evaluation (a new run: fresh step counts, fresh
+    optimizer at --learning-rate)"""
     resume: Optional[str] = None
     """continue the run of this checkpoint: its run directory, args, step, optimizer, LR schedule and RNG states;
-    flags given now that differ from their defaults override its args (e.g. a larger --total-timesteps)"""
+    flags given now override its args (e.g. a larger --total-timesteps, or a new --learning-rate)"""
     env_worker_timeout: float = 300.0
     """seconds a CPU env worker process may take to answer (a reset, a step, a whole rollout of --num-steps steps)
     before it counts as hung"""
@@ -180,6 +188,8 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
+    if backend == "gpu":
+        check_gpu_reconfiguration(args)
     args.batch_size = args.num_envs * args.num_steps
     if not args.evaluate and args.total_timesteps < args.batch_size:
         fail(f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = {args.batch_size}); "
@@ -192,6 +202,19 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     if preset:
         print(f"{backend.upper()} simulation preset: {', '.join(preset)}")
     return args, backend
+
+
+def check_gpu_reconfiguration(args: Args):
+    """ManiSkillVectorEnv refuses partial resets over several GPU envs that rebuild their scenes (one scene holds them
+    all, so one env cannot be reconfigured alone); say so before any env is built. CPU envs are one scene each."""
+    sets = [("eval-", args.eval_partial_reset, args.eval_reconfiguration_freq, args.num_eval_envs)]
+    if not args.evaluate:
+        sets.insert(0, ("", args.partial_reset, args.reconfiguration_freq, args.num_envs))
+    for prefix, partial_reset, freq, num_envs in sets:
+        if partial_reset and freq and num_envs > 1:
+            fail(f"--{prefix}reconfiguration-freq {freq} with --{prefix}partial-reset over {num_envs} envs is not "
+                 f"supported by ManiSkill's GPU simulation; pass --{prefix}reconfiguration-freq 0, "
+                 f"--no-{prefix}partial-reset or --sim-backend cpu")
 
 
 def check_env_id(env_id: str):
@@ -267,7 +290,8 @@ def video_trigger(step: int, num_steps: int, every: int) -> bool:
     return (step // num_steps) % every == 0
 
 
-def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, video_dir=None, video_trigger=None, video_steps=None):
+def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Optional[dict] = None):
+    """A ManiSkill env; `record`: RecordEpisode's arguments (output_dir, save_video, save_trajectory, ...), or None."""
     import mani_skill.envs  # noqa: F401  (env worker processes register the tasks too)
     from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
     from mani_skill.utils.wrappers.record import RecordEpisode
@@ -275,9 +299,8 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, video_dir=None
     env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
     if isinstance(env.action_space, gym.spaces.Dict):
         env = FlattenActionSpaceWrapper(env)
-    if video_dir is not None:
-        env = RecordEpisode(env, output_dir=str(video_dir), save_trajectory=False, save_video_trigger=video_trigger,
-                            max_steps_per_video=video_steps, video_fps=30)
+    if record is not None:
+        env = RecordEpisode(env, video_fps=30, **record)
     return env
 
 
@@ -306,8 +329,9 @@ class EnvBatch(gym.Env):
             torch.set_num_threads(1)  # the other workers have the other cores
             torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
             torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
-        self.envs = gym.vector.SyncVectorEnv(env_fns[:1] if in_trainer else env_fns,
-                                             autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        # in the trainer one env, to read the spaces from, that records nothing (its worker's env0 does)
+        fns = [functools.partial(env_fns[0], record=None)] if in_trainer else env_fns
+        self.envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
         self.single_observation_space = self.envs.single_observation_space
         self.single_action_space = self.envs.single_action_space
         self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, len(env_fns))
@@ -559,29 +583,33 @@ def start_fork_server():
             signal.signal(signum, handler)
 
 
-def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir: Optional[Path] = None):
+def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, record: Optional[dict] = None):
     """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs:
     worker processes, at most one per core, each stepping its share (CPUVectorEnv). Both return torch tensors in
-    ManiSkill's info layout, and collect_rollout and evaluate run over either: the training loop has one path."""
+    ManiSkill's info layout, and collect_rollout and evaluate run over either: the training loop has one path.
+    `record`: what RecordEpisode saves (output_dir, save_video, save_trajectory); on CPU each env records into
+    output_dir/env{i}."""
     from mani_skill.utils.gym_utils import find_max_episode_steps_value
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
     ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
-    env_kwargs = dict(obs_mode="state", render_mode="rgb_array" if video_dir else None,
+    env_kwargs = dict(obs_mode="state", render_mode="rgb_array" if record and record["save_video"] else None,
                       reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq)
     if args.control_mode is not None:
         env_kwargs["control_mode"] = args.control_mode
     if not torch.cuda.is_available():
         env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
-    video = {}
-    if video_dir is not None:
+    if record is not None:
         trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
                                                          every=args.save_train_video_freq)
-        video = dict(video_trigger=trigger, video_steps=args.num_eval_steps if for_eval else args.num_steps)
+        record = dict(record, save_video_trigger=trigger, trajectory_name="trajectory",
+                      max_steps_per_video=args.num_eval_steps if for_eval else args.num_steps)
+        if record["save_trajectory"]:
+            record.update(source_type="rl", source_desc=f"ppo.py, deterministic policy of {args.checkpoint}")
     try:
         if backend == "gpu" or num_envs == 1:
             env = make_maniskill_env(args.env_id, num_envs, "physx_cuda" if backend == "gpu" else "physx_cpu",
-                                     env_kwargs, video_dir, **video)
+                                     env_kwargs, record)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
             envs.max_episode_steps = find_max_episode_steps_value(env)  # as CPUVectorEnv has it
             return envs
@@ -594,7 +622,7 @@ def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, video_dir
                   f"{max_workers} uses every core")
         per_worker = num_envs // workers
         env_fns = [functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id,
-                                     video_dir=video_dir / f"env{i}" if video_dir else None, **video)
+                                     record=record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}"))
                    for i in range(num_envs)]
         fns = [functools.partial(EnvBatch, env_fns[w * per_worker:(w + 1) * per_worker],
                                  torch_seed=int(np.random.SeedSequence([args.seed, for_eval, w]).generate_state(1)[0]))
@@ -810,18 +838,36 @@ def rng_state() -> dict:
 
 def set_rng_state(state: dict):
     torch.set_rng_state(state["torch"].cpu())
-    if state["cuda"] and torch.cuda.is_available():
-        torch.cuda.set_rng_state_all([s.cpu() for s in state["cuda"]])
+    if torch.cuda.is_available():  # the states of the GPUs that are still visible
+        for device, cuda_state in enumerate(state["cuda"][:torch.cuda.device_count()]):
+            torch.cuda.set_rng_state(cuda_state.cpu(), device)
     name, keys, *rest = state["numpy"]
     np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
     random.setstate((state["python"][0], tuple(state["python"][1]), state["python"][2]))
 
 
-def write_atomically(path: Path, write):
-    """`write(tmp_path)` then a rename, so a crash never leaves a truncated file under the real name."""
+class WriteError(RuntimeError):
+    """A file of the run could not be written: a full disk, a quota, a read-only directory."""
+
+
+def write_error(path: Path, error: OSError) -> WriteError:
+    return WriteError(f"cannot write {path} ({error.strerror or error})")
+
+
+def write_atomically(path: Path, data: bytes):
+    """Writes a temporary file, syncs it and renames it, so that a crash never leaves a truncated file under the real
+    name; a failed write removes the temporary file and raises WriteError."""
     tmp = path.with_name(path.name + ".tmp")
-    write(tmp)
-    os.replace(tmp, path)
+    try:
+        with open(tmp, "wb") as f:
+            f.write(data)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except OSError as e:
+        with contextlib.suppress(OSError):
+            tmp.unlink(missing_ok=True)
+        raise write_error(path, e) from None
 
 
 def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs, evaluated: bool):
@@ -829,7 +875,9 @@ def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, 
     state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
                  iteration=iteration, evaluated=evaluated, obs_shape=list(envs.single_observation_space.shape),
                  act_shape=list(envs.single_action_space.shape), rng=rng_state())
-    write_atomically(path, lambda tmp: torch.save(state, tmp))
+    buffer = io.BytesIO()  # serialised here, written by write_atomically: torch's own file writer hides the OS error
+    torch.save(state, buffer)
+    write_atomically(path, buffer.getvalue())
 
 
 def load_checkpoint(path: str) -> dict:
@@ -839,7 +887,11 @@ def load_checkpoint(path: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
-        # torch wraps the unpickler's reason in advice about weights_only=False, which does not apply here
+        # torch wraps the unpickler's reason in advice to load with weights_only=False: never do that with such a file
+        pickled = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
+        if pickled:
+            fail(f"checkpoint {path} holds a pickled Python object ({pickled.group(1)}), not only tensors; ppo.py "
+                 "loads weights only, as unpickling such a file can run any code: use a checkpoint of ppo.py or a state_dict")
         detail = str(e).split("WeightsUnpickler error:")[-1].strip().splitlines() or ["no detail"]
         fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {detail[0]}); it is truncated, corrupted or not a "
              "ppo.py checkpoint")
@@ -861,9 +913,55 @@ def load_agent(agent, ckpt: dict, path: str, envs):
         fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode it was trained with")
 
 
-def log_scalars(writer, prefix: str, values: dict, step: int):
-    for k, v in values.items():
-        writer.add_scalar(f"{prefix}/{k}", v, step)
+class Logger:
+    """TensorBoard scalars in the run directory (wandb syncs them with --track). A write that fails becomes a
+    WriteError naming the event file; TensorBoard writes in a thread of its own and raises its failure at the next call."""
+
+    def __init__(self, run_dir: Path, purge_step: Optional[int]):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.run_dir = run_dir
+        threading.excepthook = quiet_write_errors
+        with self.errors():
+            self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
+
+    @contextlib.contextmanager
+    def errors(self):
+        try:
+            yield
+        except OSError as e:
+            files = sorted(self.run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
+            raise write_error(files[-1] if files else self.run_dir, e) from None
+
+    def scalars(self, prefix: str, values: dict, step: int):
+        with self.errors():
+            for k, v in values.items():
+                self.writer.add_scalar(f"{prefix}/{k}", v, step)
+
+    def text(self, tag: str, text: str):
+        with self.errors():
+            self.writer.add_text(tag, text)
+
+    def close(self):
+        with self.errors():
+            self.writer.close()
+
+    def __enter__(self):
+        return self
+
+    def __exit__(self, exc_type, *_):
+        if exc_type is None:
+            self.close()
+        else:  # on the way out of a failure, the first error is the one to report
+            with contextlib.suppress(WriteError):
+                self.close()
+
+
+def quiet_write_errors(hook_args):
+    """threading.excepthook: a thread's failed write is reported by the main thread in one line (Logger); its
+    traceback would only repeat it."""
+    if not issubclass(hook_args.exc_type, OSError):
+        threading.__excepthook__(hook_args)
 
 
 def format_duration(seconds: float) -> str:
@@ -962,11 +1060,15 @@ def main(argv: Optional[list[str]] = None):
             check_env_id(args.env_id)
             if args.checkpoint:
                 ckpt = load_checkpoint(args.checkpoint)
-            if args.exp_name is None:
-                args.exp_name = Path(__file__).stem
-            run_name = f"{args.env_id}__{args.exp_name}__{args.seed}__{int(time.time())}"
-            run_dir = Path(args.resume).parent if args.resume else Path("runs") / run_name
-            check_writable(run_dir)
+            if args.evaluate:
+                trajectory = eval_output_dir(args) / "trajectory.h5"
+                if args.save_trajectory and trajectory.exists():
+                    fail(f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
+                         "--no-save-trajectory")
+                check_writable(trajectory.parent)
+            else:
+                run_dir = run_directory(args)
+                check_writable(run_dir)
             check_vulkan()
 
             random.seed(args.seed)
@@ -980,10 +1082,10 @@ def main(argv: Optional[list[str]] = None):
                 torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
 
             if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
+                train_videos = dict(output_dir=run_dir / "train_videos", save_video=True, save_trajectory=False)
                 envs = make_envs(args, backend, args.num_envs, for_eval=False,
-                                 video_dir=run_dir / "train_videos" if args.save_train_video_freq else None)
-            eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True,
-                                  video_dir=run_dir / "videos" if args.capture_video else None)
+                                 record=train_videos if args.save_train_video_freq else None)
+            eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True, record=eval_recording(args, run_dir))
         if stop.signum is not None:
             print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
                   f"{nothing_lost(run_dir)}", file=sys.stderr)
@@ -997,10 +1099,62 @@ def main(argv: Optional[list[str]] = None):
         sys.exit(128 + signal.SIGINT)
     except EnvWorkerError as e:
         fail(str(e))
+    except WriteError as e:
+        fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
     finally:
         for e in (envs, eval_envs):
             if e is not None:
                 e.close()
+
+
+def run_directory(args: Args) -> Path:
+    """The resumed run's directory, or a new one: runs/{exp_name}, or a generated name. A new run never writes into
+    an earlier run's directory."""
+    if args.resume:
+        return Path(args.resume).parent
+    run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{int(time.time())}")
+    if latest_checkpoint(run_dir):
+        fail(f"{run_dir} already holds a run; continue it with --resume {latest_checkpoint(run_dir)}, or pick another "
+             "--exp-name")
+    if any(run_dir.glob("events.out.tfevents.*")):
+        fail(f"{run_dir} already holds a run's TensorBoard logs (no checkpoint); pick another --exp-name")
+    return run_dir
+
+
+def latest_checkpoint(run_dir: Path) -> Optional[Path]:
+    """The newest checkpoint in run_dir: each is complete (written atomically), so this is the last good one."""
+    return max(run_dir.glob("*.pt"), key=lambda p: p.stat().st_mtime, default=None)
+
+
+def eval_output_dir(args: Args) -> Path:
+    """Where --evaluate writes its trajectories and videos: test_videos/ beside the checkpoint, as upstream."""
+    return Path(args.checkpoint).parent / "test_videos"
+
+
+def eval_recording(args: Args, run_dir: Optional[Path]) -> Optional[dict]:
+    """What RecordEpisode saves of the evaluation: videos (--capture-video) into the run's videos/ in training; with
+    --evaluate, videos and trajectories (--save-trajectory) into test_videos/ beside the checkpoint."""
+    trajectory = args.evaluate and args.save_trajectory
+    if not (args.capture_video or trajectory):
+        return None
+    out = eval_output_dir(args) if args.evaluate else run_dir / "videos"
+    return dict(output_dir=out, save_video=args.capture_video, save_trajectory=trajectory)
+
+
+def merge_env_trajectories(out: Path):
+    """On CPU each eval env records its own trajectory into out/env{i}: merge them into out/trajectory.h5 (+ .json)
+    with ManiSkill's own tool, then drop the parts."""
+    from mani_skill.trajectory.merge_trajectory import merge_trajectories
+
+    parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
+    if not parts:
+        return
+    merge_trajectories(str(out / "trajectory.h5"), parts)
+    for part in parts:
+        part.unlink()
+        part.with_suffix(".json").unlink()
+        if not any(part.parent.iterdir()):
+            part.parent.rmdir()
 
 
 def nothing_lost(run_dir: Optional[Path]) -> str:
@@ -1013,24 +1167,27 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     agent.eval()
     metrics = evaluate(agent, eval_envs, args.num_eval_steps, device, seed=args.seed)
     print(json.dumps(metrics, indent=2))
+    if args.save_trajectory:
+        eval_envs.close()  # RecordEpisode writes the trajectories as it closes
+        merge_env_trajectories(eval_output_dir(args))
+        print(f"wrote the evaluation trajectories to {eval_output_dir(args) / 'trajectory.h5'}")
     out = Path(args.checkpoint).with_suffix(".eval.json")
     report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
-    write_atomically(out, lambda tmp: tmp.write_text(report))
+    write_atomically(out, report.encode())
     print(f"wrote {out}")
 
 
 def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
-    from torch.utils.tensorboard import SummaryWriter
-
     agent = Agent(envs).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
     completed, global_step = 0, 0  # completed iterations, and their env steps
-    if ckpt is not None:
+    if ckpt is not None:  # --checkpoint: the weights only, for a new run with a fresh optimizer
         load_agent(agent, ckpt, args.resume or args.checkpoint, envs)
-        if "optimizer" in ckpt:
-            optimizer.load_state_dict(ckpt["optimizer"])
     if args.resume:
         completed, global_step = ckpt["iteration"], ckpt["global_step"]
+        if "optimizer" in ckpt:
+            optimizer.load_state_dict(ckpt["optimizer"])
+            optimizer.param_groups[0]["lr"] = args.learning_rate  # the saved one would override a new --learning-rate
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
     if args.track:
@@ -1040,9 +1197,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)
-    # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
-    writer = SummaryWriter(str(run_dir), purge_step=global_step + 1 if args.resume else None)
-    writer.add_text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
     print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
           f"{args.num_envs} envs, device {device}, iterations {completed + 1}..{args.num_iterations} of {args.batch_size} steps")
 
@@ -1051,35 +1205,35 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     bounds = action_bounds(envs, device)
     next_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
     next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
-    eval_success, start_time, start_step, last_ckpt = float("nan"), time.time(), global_step, None
+    eval_success, start_time, start_step = float("nan"), time.time(), global_step
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
     # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
     rollout_threads = torch.get_num_threads()
     update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
 
     def checkpoint(name, evaluated=False):
-        nonlocal last_ckpt
         save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs, evaluated)
-        last_ckpt = run_dir / name
-        return last_ckpt
+        return run_dir / name
 
     def evaluate_and_checkpoint(name):
         nonlocal eval_success
         agent.eval()
         metrics = evaluate(agent, eval_envs, args.num_eval_steps, device, seed=args.seed + global_step)
-        log_scalars(writer, "eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
+        logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
         eval_success = metrics.get("success_once", float("nan"))
         if args.save_model:
             checkpoint(name, evaluated=True)
 
     def stop_with_checkpoint(reason: str, code):
         path = checkpoint("last_ckpt.pt")
-        writer.close()
+        logger.close()
         print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
         print(f"resume with: python {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
         sys.exit(code)
 
-    with StopSignals() as stop:
+    # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
+    with Logger(run_dir, purge_step=global_step + 1 if args.resume else None) as logger, StopSignals() as stop:
+        logger.text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         try:
             for iteration in range(completed + 1, args.num_iterations + 1):
                 if (iteration - 1) % args.eval_freq == 0 and not (iteration == completed + 1 and evaluated_already):
@@ -1104,19 +1258,18 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 torch.set_num_threads(rollout_threads)
                 update_time = time.time() - update_start
                 if diverged:
-                    writer.close()
                     fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
-                         f"was saved (last good checkpoint: {last_ckpt or 'none'}); try a lower --learning-rate or "
-                         "--reward-scale")
+                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
+                         "--learning-rate or --reward-scale")
                 completed, global_step = iteration, global_step + args.batch_size
 
                 elapsed = time.time() - start_time
                 sps = int((global_step - start_step) / elapsed)
-                log_scalars(writer, "train", episode_stats.means(), global_step)
-                log_scalars(writer, "losses", losses, global_step)
-                log_scalars(writer, "charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                log_scalars(writer, "time", dict(rollout_time=rollout_time, env_step_time=step_time,
-                                                 update_time=update_time), global_step)
+                logger.scalars("train", episode_stats.means(), global_step)
+                logger.scalars("losses", losses, global_step)
+                logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
+                logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
+                               global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
                 print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
                       f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
@@ -1124,9 +1277,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                     stop_with_checkpoint(f"stopped by {signal.Signals(stop.signum).name}", 128 + stop.signum)
         except EnvWorkerError as e:
             stop_with_checkpoint(str(e), 1)
-
-    evaluate_and_checkpoint("final_ckpt.pt")
-    writer.close()
+        evaluate_and_checkpoint("final_ckpt.pt")
     print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once {eval_success:.2f}"
           + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
 

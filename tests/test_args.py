@@ -1,5 +1,7 @@
 """Args: the backend presets and the command-line flags that override them (resolve_args, flags_given)."""
 
+import pytest
+
 import ppo
 
 
@@ -34,3 +36,44 @@ def test_cpu_default_num_envs_is_bounded():
 def test_flags_given_reads_every_spelling():
     argv = ["--num-envs", "4", "--num_steps=10", "--no-capture-video", "--seed", "1", "--bogus", "x"]
     assert ppo.flags_given(argv) == {"num_envs", "num_steps", "capture_video", "seed"}
+
+
+# ManiSkillVectorEnv asserts that GPU envs with partial resets are never reconfigured (one scene holds them all)
+GPU_REFUSED = {
+    "training": (dict(reconfiguration_freq=5), "--reconfiguration-freq 5 with --partial-reset over 512 envs"),
+    "eval": (dict(eval_partial_reset=True), "--eval-reconfiguration-freq 1 with --eval-partial-reset over 8 envs"),
+}
+
+
+@pytest.mark.parametrize("case", list(GPU_REFUSED))
+def test_gpu_refuses_reconfiguring_envs_with_partial_resets(case):
+    overrides, message = GPU_REFUSED[case]
+    with pytest.raises(SystemExit) as exit_info:
+        ppo.resolve_args(ppo.Args(**overrides), cuda_available=True)
+    assert str(exit_info.value.code).startswith(f"error: {message}")
+    assert "--sim-backend cpu" in str(exit_info.value.code)
+
+
+@pytest.mark.parametrize("overrides", [
+    dict(reconfiguration_freq=5, partial_reset=False),  # no partial resets
+    dict(reconfiguration_freq=0),  # never reconfigured
+    dict(reconfiguration_freq=5, num_envs=1, num_minibatches=1),  # one env may be
+    dict(eval_partial_reset=True, eval_reconfiguration_freq=0),
+    dict(eval_partial_reset=True, num_eval_envs=1),
+])
+def test_gpu_accepts_what_maniskill_accepts(overrides):
+    _, backend = ppo.resolve_args(ppo.Args(**overrides), cuda_available=True)
+    assert backend == "gpu"
+
+
+@pytest.mark.parametrize("overrides", [dict(reconfiguration_freq=5), dict(eval_partial_reset=True)])
+def test_cpu_accepts_reconfiguring_envs_with_partial_resets(overrides):
+    _, backend = ppo.resolve_args(ppo.Args(**overrides), cuda_available=False)  # one ManiSkill scene per CPU env
+    assert backend == "cpu"
+    _, backend = ppo.resolve_args(ppo.Args(sim_backend="cpu", **overrides), cuda_available=True)
+    assert backend == "cpu"
+
+
+def test_evaluate_on_gpu_checks_only_the_eval_envs():
+    args, _ = ppo.resolve_args(ppo.Args(evaluate=True, checkpoint="x.pt", reconfiguration_freq=5), cuda_available=True)
+    assert args.evaluate
