@@ -4,11 +4,13 @@
     python ppo.py --evaluate --checkpoint runs/<run>/final_ckpt.pt
     python ppo.py --help                          # every flag, documented
 
-CleanRL-style: Args, Agent, environments, rollout, GAE, PPO update, evaluation, checkpoints, main -- top to bottom.
+CleanRL-style, top to bottom: Args, Agent, rollout, GAE, PPO update, evaluation, train, main -- the algorithm; then
+the plumbing: argument checks, the envs (in this process, or a pool of CPU env worker processes), checkpoints and
+logs, signals.
 """
 
-from __future__ import annotations
 
+from __future__ import annotations
 import contextlib
 import difflib
 import functools
@@ -28,7 +30,6 @@ from dataclasses import asdict, dataclass, fields
 from pathlib import Path
 from types import SimpleNamespace
 from typing import Literal, Optional
-
 import gymnasium as gym
 import numpy as np
 import torch
@@ -143,12 +144,427 @@ class Args:
     """(computed) total_timesteps // batch_size"""
 
 
+# --------------------------------------------------------------------------------------------------------------- Agent
+def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+    torch.nn.init.orthogonal_(layer.weight, std)
+    torch.nn.init.constant_(layer.bias, bias_const)
+    return layer
+
+
+def mlp(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
+    return nn.Sequential(
+        layer_init(nn.Linear(in_dim, 256)),
+        nn.Tanh(),
+        layer_init(nn.Linear(256, 256)),
+        nn.Tanh(),
+        layer_init(nn.Linear(256, 256)),
+        nn.Tanh(),
+        layer_init(nn.Linear(256, out_dim), std=out_std),
+    )
+
+
+class Agent(nn.Module):
+    """Separate actor and critic MLPs; a Gaussian policy with a state-independent log-std."""
+
+    def __init__(self, envs):
+        super().__init__()
+        obs_dim = int(np.prod(envs.single_observation_space.shape))
+        act_dim = int(np.prod(envs.single_action_space.shape))
+        self.critic = mlp(obs_dim, 1, out_std=1.0)  # upstream leaves sqrt(2) here; the architecture says 1.0
+        self.actor_mean = mlp(obs_dim, act_dim, out_std=0.01 * np.sqrt(2))
+        self.actor_logstd = nn.Parameter(torch.ones(1, act_dim) * -0.5)
+
+    def get_value(self, x) -> torch.Tensor:
+        return self.critic(x)
+
+    def get_action(self, x, deterministic=False) -> torch.Tensor:
+        action_mean = self.actor_mean(x)
+        if deterministic:
+            return action_mean
+        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean))).sample()
+
+    def get_action_and_value(self, x, action=None):
+        action_mean = self.actor_mean(x)
+        probs = Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
+        if action is None:
+            action = probs.sample()
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+
+
+# ------------------------------------------------------------------------------------------------------------- Rollout
+@dataclass
+class Rollout:
+    """One iteration's experience, (num_steps, num_envs, ...) tensors on the training device."""
+
+    obs: torch.Tensor
+    actions: torch.Tensor
+    logprobs: torch.Tensor
+    rewards: torch.Tensor
+    dones: torch.Tensor  # dones[t] = 1: obs[t] begins a new episode
+    values: torch.Tensor
+    final_values: torch.Tensor  # V(final observation) of the episode that ended at step t, else 0
+
+    @classmethod
+    def empty(cls, num_steps, num_envs, obs_shape, act_shape, device):
+        z = functools.partial(torch.zeros, device=device)
+        return cls(z((num_steps, num_envs) + obs_shape), z((num_steps, num_envs) + act_shape), z(num_steps, num_envs),
+                   z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs))
+
+
+class EpisodeStats:
+    """Sums the episode metrics of finished episodes on the device (no sync per step); `means()` reads them once."""
+
+    def __init__(self):
+        self.sums, self.count = defaultdict(float), 0
+
+    def add(self, infos: dict):
+        if "final_info" not in infos:
+            return
+        done = infos["_final_info"]
+        for k, v in infos["final_info"]["episode"].items():
+            self.sums[k] = self.sums[k] + (v.float() * done).sum()
+        self.count = self.count + done.sum()
+
+    def means(self) -> dict[str, float]:
+        n = int(self.count)
+        return {k: float(v) / n for k, v in self.sums.items()} if n else {}
+
+
+def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
+    """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
+    the seconds spent stepping the envs. `envs`: vector envs in this process with ManiSkillVectorEnv's outputs (the
+    trainer's ManiSkill envs, or a CPU env worker's CPUEnvs). The policy does not change during the rollout, so the
+    values and log-probabilities are computed afterwards, for the whole rollout at once: each step runs the actor only."""
+    stats, step_time = EpisodeStats(), 0.0
+    buf.final_values.zero_()
+    for step in range(args.num_steps):
+        buf.obs[step], buf.dones[step] = next_obs, next_done
+        with torch.no_grad():
+            buf.actions[step] = agent.get_action(next_obs)
+        step_start = time.perf_counter()
+        obs, reward, terminations, truncations, infos = envs.step(torch.clamp(buf.actions[step], *bounds))
+        step_time += time.perf_counter() - step_start
+        terminations = terminations.to(device)
+        next_obs, next_done = obs.to(device), (terminations | truncations.to(device)).float()
+        buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
+        if "final_info" in infos:
+            stats.add(infos)
+            bootstrap = infos["_final_info"].to(device)
+            if args.bootstrap_at_done == "truncated":
+                bootstrap = bootstrap & ~terminations
+            with torch.no_grad():
+                final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
+            buf.final_values[step] = torch.where(bootstrap, final_value, 0.0)
+    with torch.no_grad():
+        _, logprobs, _, values = agent.get_action_and_value(buf.obs.flatten(0, 1), buf.actions.flatten(0, 1))
+    buf.logprobs.copy_(logprobs.view_as(buf.logprobs))
+    buf.values.copy_(values.view_as(buf.values))
+    return next_obs, next_done, stats, step_time
+
+
+# ----------------------------------------------------------------------------------------------------------------- GAE
+def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda, finite_horizon_gae=False):
+    """Advantages and returns, (num_steps, num_envs). dones[t] = 1 when obs[t] begins a new episode; final_values[t] is
+    the bootstrap value of an episode that ended at step t (0 otherwise); next_value/next_done describe the step after."""
+    num_steps = rewards.shape[0]
+    advantages = torch.zeros_like(rewards)
+    lastgaelam = torch.zeros_like(next_value)
+    lam_coef_sum = reward_term_sum = value_term_sum = torch.zeros_like(next_value)
+    for t in reversed(range(num_steps)):
+        next_not_done = 1.0 - (next_done if t == num_steps - 1 else dones[t + 1])
+        next_values = next_value if t == num_steps - 1 else values[t + 1]
+        real_next_values = next_not_done * next_values + final_values[t]
+        if finite_horizon_gae:
+            # eq. 16's first line: sum_k lambda^k * (k+1-step return) - V(s_t), divided by sum_k lambda^k
+            lam_coef_sum = 1.0 + gae_lambda * lam_coef_sum * next_not_done
+            reward_term_sum = gae_lambda * gamma * reward_term_sum * next_not_done + lam_coef_sum * rewards[t]
+            value_term_sum = gae_lambda * gamma * value_term_sum * next_not_done + gamma * real_next_values
+            advantages[t] = (reward_term_sum + value_term_sum) / lam_coef_sum - values[t]
+        else:
+            delta = rewards[t] + gamma * real_next_values - values[t]
+            advantages[t] = lastgaelam = delta + gamma * gae_lambda * next_not_done * lastgaelam
+    return advantages, advantages + values
+
+
+# ---------------------------------------------------------------------------------------------------------- PPO update
+def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, args: Args):
+    """The clipped surrogate, the (optionally clipped) value loss and the entropy bonus; returns (loss, stats)."""
+    logratio = newlogprob - oldlogprob
+    ratio = logratio.exp()
+    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    newvalue = newvalue.view(-1)
+    v_loss_unclipped = (newvalue - returns) ** 2
+    if args.clip_vloss:
+        v_clipped = oldvalue + torch.clamp(newvalue - oldvalue, -args.clip_coef, args.clip_coef)
+        v_loss = 0.5 * torch.max(v_loss_unclipped, (v_clipped - returns) ** 2).mean()
+    else:
+        v_loss = 0.5 * v_loss_unclipped.mean()
+    entropy_loss = entropy.mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    with torch.no_grad():
+        stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
+                     old_approx_kl=(-logratio).mean(),
+                     approx_kl=((ratio - 1) - logratio).mean(), clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
+    return loss, stats
+
+
+def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict[str, float], Optional[str]]:
+    """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl.
+    Returns the last minibatch's stats and the first quantity that became NaN/inf (loss, gradients, parameters)."""
+    b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
+    b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
+    b_logprobs, b_values = buf.logprobs.reshape(-1), buf.values.reshape(-1)
+    b_advantages, b_returns = advantages.reshape(-1), returns.reshape(-1)
+    clipfracs, stats = [], {}
+    no = functools.partial(torch.zeros, (), dtype=torch.bool, device=b_obs.device)
+    nonfinite = dict(loss=no(), gradients=no())  # flags kept on the device: no sync per minibatch
+    for _epoch in range(args.update_epochs):
+        perm = torch.randperm(args.batch_size, device=b_obs.device)
+        for start in range(0, args.batch_size, args.minibatch_size):
+            mb = perm[start:start + args.minibatch_size]
+            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
+            mb_adv = b_advantages[mb]
+            if args.norm_adv:
+                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+            loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy, args)
+            clipfracs.append(stats["clipfrac"])
+            if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+                break
+            optimizer.zero_grad()
+            loss.backward()
+            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
+            nonfinite["loss"] |= ~torch.isfinite(loss)
+            nonfinite["gradients"] |= ~torch.isfinite(grad_norm)
+            optimizer.step()
+        else:
+            continue
+        break
+    y_pred, y_true = b_values, b_returns
+    var_y = y_true.var()
+    out = {k: float(v) for k, v in stats.items()}
+    out["clipfrac"] = float(torch.stack(clipfracs).mean())
+    out["explained_variance"] = float("nan") if var_y == 0 else float(1 - (y_true - y_pred).var() / var_y)
+    nonfinite["parameters"] = ~torch.stack([torch.isfinite(p).all() for p in agent.parameters()]).all()
+    diverged = next((k for k, bad in nonfinite.items() if bad), None)
+    return out, diverged
+
+
+# ---------------------------------------------------------------------------------------------------------- Evaluation
+def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[str, float]:
+    """Runs the deterministic policy (the Gaussian's mean) for num_eval_steps from a reset seeded with `seed`, so that
+    an evaluation reproduces; means over the episodes that finished."""
+    bounds = action_bounds(eval_envs, device)
+    obs, _ = eval_envs.reset(seed=seed)
+    stats = EpisodeStats()
+    for _ in range(num_eval_steps):
+        with torch.no_grad():
+            action = agent.get_action(obs.to(device), deterministic=True)
+        obs, _, _, _, infos = eval_envs.step(torch.clamp(action, *bounds))
+        stats.add(infos)
+    means = stats.means()
+    means["num_episodes"] = int(stats.count)
+    return means
+
+
+# ------------------------------------------------------------------------------------------------------------ Training
+def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
+    agent = Agent(envs).to(device)
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
+    completed, global_step = 0, 0  # completed iterations, and their env steps
+    if ckpt is not None:  # --checkpoint: the weights only, for a new run with a fresh optimizer
+        load_agent(agent, ckpt, args.resume or args.checkpoint, envs)
+    if args.resume:
+        completed, global_step = ckpt["iteration"], ckpt["global_step"]
+        if "optimizer" in ckpt:
+            optimizer.load_state_dict(ckpt["optimizer"])
+            optimizer.param_groups[0]["lr"] = args.learning_rate  # the saved one would override a new --learning-rate
+        if "rng" in ckpt:
+            set_rng_state(ckpt["rng"])
+    if args.track:
+        try:
+            import wandb
+        except ImportError:
+            fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
+        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
+                   name=run_dir.name, save_code=True)
+    print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
+          f"{args.num_envs} envs, device {device}, iterations {completed + 1}..{args.num_iterations} of {args.batch_size} steps")
+
+    obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
+    buf = Rollout.empty(args.num_steps, args.num_envs, obs_shape, act_shape, device)
+    next_obs = envs.reset(seed=args.seed + global_step).to(device)  # a resumed run starts fresh episodes
+    next_done = torch.zeros(args.num_envs, device=device)
+    eval_success, start_time, start_step = float("nan"), time.time(), global_step
+    evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
+    # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
+    rollout_threads = torch.get_num_threads()
+    update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
+
+    def checkpoint(name, evaluated=False):
+        save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs, evaluated)
+        return run_dir / name
+
+    def evaluate_and_checkpoint(name):
+        nonlocal eval_success
+        agent.eval()
+        metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed + global_step)
+        logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
+        eval_success = metrics.get("success_once", float("nan"))
+        if args.save_model:
+            checkpoint(name, evaluated=True)
+
+    def stop_with_checkpoint(reason: str, code):
+        path = checkpoint("last_ckpt.pt")
+        logger.close()
+        print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
+        print(f"resume with: python {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
+        sys.exit(code)
+
+    # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
+    with Logger(run_dir, purge_step=global_step + 1 if args.resume else None) as logger, StopSignals() as stop:
+        logger.text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        try:
+            for iteration in range(completed + 1, args.num_iterations + 1):
+                if (iteration - 1) % args.eval_freq == 0 and not (iteration == completed + 1 and evaluated_already):
+                    evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
+                if args.anneal_lr:
+                    optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate
+
+                rollout_start = time.time()
+                agent.eval()
+                next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, next_obs, next_done, args)
+                with torch.no_grad():
+                    next_value = agent.get_value(next_obs).view(-1)
+                    advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value,
+                                                      next_done, args.gamma, args.gae_lambda, args.finite_horizon_gae)
+                rollout_time = time.time() - rollout_start
+
+                update_start = time.time()
+                agent.train()
+                torch.set_num_threads(update_threads)
+                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
+                torch.set_num_threads(rollout_threads)
+                update_time = time.time() - update_start
+                if diverged:
+                    fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
+                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
+                         "--learning-rate or --reward-scale")
+                completed, global_step = iteration, global_step + args.batch_size
+
+                elapsed = time.time() - start_time
+                sps = int((global_step - start_step) / elapsed)
+                logger.scalars("train", episode_stats.means(), global_step)
+                logger.scalars("losses", losses, global_step)
+                logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
+                logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
+                               global_step)
+                eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
+                print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
+                      f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
+                if stop.signum is not None:
+                    stop_with_checkpoint(f"stopped by {signal.Signals(stop.signum).name}", 128 + stop.signum)
+        except EnvWorkerError as e:
+            stop_with_checkpoint(str(e), 1)
+        evaluate_and_checkpoint("final_ckpt.pt")
+    print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once {eval_success:.2f}"
+          + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
+
+
+# ---------------------------------------------------------------------------------------------------------------- main
+def main(argv: Optional[list[str]] = None):
+    import tyro
+
+    argv = sys.argv[1:] if argv is None else argv
+    args = tyro.cli(Args, args=argv)
+    given = flags_given(argv)
+    ckpt = None
+    if args.resume:
+        ckpt = load_checkpoint(args.resume)
+        args = resumed_args(args, given, ckpt, args.resume)
+        given = {f.name for f in fields(Args)}  # the run's presets were applied when it started
+    args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
+    if args.resume and ckpt["iteration"] >= args.num_iterations:
+        fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
+             "--total-timesteps to train further")
+    envs = eval_envs = run_dir = None
+    try:
+        # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
+        with StopSignals(until="once the envs are built") as stop:
+            check_env_id(args.env_id)
+            if args.checkpoint:
+                ckpt = load_checkpoint(args.checkpoint)
+            if args.evaluate:
+                trajectory = eval_output_dir(args) / "trajectory.h5"
+                if args.save_trajectory and trajectory.exists():
+                    fail(f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
+                         "--no-save-trajectory")
+                check_writable(trajectory.parent)
+            else:
+                run_dir = run_directory(args)
+                check_writable(run_dir)
+            check_vulkan()
+
+            random.seed(args.seed)
+            np.random.seed(args.seed)
+            torch.manual_seed(args.seed)
+            torch.backends.cudnn.deterministic = args.torch_deterministic
+            # NaNs are caught after each update by the divergence check; validating every distribution only costs time
+            torch.distributions.Distribution.set_default_validate_args(False)
+            device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+            if backend == "cpu":
+                torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
+
+            if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
+                train_videos = dict(output_dir=run_dir / "train_videos", save_video=True, save_trajectory=False)
+                envs = make_envs(args, backend, args.num_envs, device, for_eval=False,
+                                 record=train_videos if args.save_train_video_freq else None)
+            eval_envs = make_envs(args, backend, args.num_eval_envs, device, for_eval=True,
+                                  record=eval_recording(args, run_dir))
+        if stop.signum is not None:
+            print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
+                  f"{nothing_lost(run_dir)}", file=sys.stderr)
+            sys.exit(128 + stop.signum)
+        warn_short_eval(args, eval_envs)
+        if args.evaluate:
+            return run_evaluation_only(args, eval_envs, ckpt, device)
+        train(args, run_dir, envs, eval_envs, ckpt, device, backend)
+    except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
+        print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
+        sys.exit(128 + signal.SIGINT)
+    except EnvWorkerError as e:
+        fail(str(e))
+    except WriteError as e:
+        fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
+    finally:
+        for e in (envs, eval_envs):
+            if e is not None:
+                e.close()
+
+
+def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
+    """--evaluate: the checkpoint's policy over the eval envs; metrics to stdout and JSON, trajectories to test_videos."""
+    agent = Agent(eval_envs).to(device)
+    load_agent(agent, ckpt, args.checkpoint, eval_envs)
+    agent.eval()
+    metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed)
+    print(json.dumps(metrics, indent=2))
+    if args.save_trajectory:
+        eval_envs.close()  # RecordEpisode writes the trajectories as it closes
+        merge_env_trajectories(eval_output_dir(args))
+        print(f"wrote the evaluation trajectories to {eval_output_dir(args) / 'trajectory.h5'}")
+    out = Path(args.checkpoint).with_suffix(".eval.json")
+    report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
+    write_atomically(out, report.encode())
+    print(f"wrote {out}")
+
+
+# ============================================================================================ Supporting code
+# ------------------------------------------------------------------------------------------------ Arguments and checks
 # Upstream's defaults on GPU. CPU simulation affords a few envs only, and their small batches made PPO unstable; a
-# 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (README, "Learning on CPU").
+# 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (docs/design.md, "The CPU preset").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_envs: cpu_default_num_envs()
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
-STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # stop after the iteration: Ctrl-C, kill, Slurm's preemption notice
 
 
 def fail(message: str):
@@ -217,6 +633,32 @@ def check_gpu_reconfiguration(args: Args):
                  f"--no-{prefix}partial-reset or --sim-backend cpu")
 
 
+def flags_given(argv: list[str]) -> set[str]:
+    """The Args fields that the command line sets (--name, --name=value, --no-name), whatever the values."""
+    names = {f.name for f in fields(Args)}
+    given = set()
+    for token in argv:
+        if token.startswith("--"):
+            name = token[2:].split("=")[0].replace("-", "_")
+            given.add(name[3:] if name.startswith("no_") and name[3:] in names else name)
+    return given & names
+
+
+def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
+    """The checkpoint's args, overridden by the flags given on this command line."""
+    if cli.checkpoint or cli.evaluate:
+        fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
+    if "args" not in ckpt or "iteration" not in ckpt:
+        fail(f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
+             f"--checkpoint {path}")
+    names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
+    args = Args(**{k: v for k, v in ckpt["args"].items() if k in names})
+    for name in given & names:
+        setattr(args, name, getattr(cli, name))
+    args.resume, args.checkpoint = cli.resume, None
+    return args
+
+
 def check_env_id(env_id: str):
     import mani_skill.envs  # noqa: F401  (registers the tasks with gymnasium)
 
@@ -237,57 +679,93 @@ def check_vulkan():
              "lavapipe (Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`, see README)")
 
 
-# ---------------------------------------------------------------------------------------------------------------- Agent
-def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
-    torch.nn.init.orthogonal_(layer.weight, std)
-    torch.nn.init.constant_(layer.bias, bias_const)
-    return layer
+def check_writable(run_dir: Path):
+    """Creates the run directory's parent and proves it writable; the run directory itself comes with the first file,
+    so a run that fails its checks leaves no empty one behind."""
+    try:
+        run_dir.parent.mkdir(parents=True, exist_ok=True)
+        probe = run_dir.parent / f".write_test_{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        fail(f"cannot write the run directory {run_dir} ({e.strerror}); run from a writable directory")
 
 
-def mlp(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
-    return nn.Sequential(
-        layer_init(nn.Linear(in_dim, 256)),
-        nn.Tanh(),
-        layer_init(nn.Linear(256, 256)),
-        nn.Tanh(),
-        layer_init(nn.Linear(256, 256)),
-        nn.Tanh(),
-        layer_init(nn.Linear(256, out_dim), std=out_std),
-    )
+def run_directory(args: Args) -> Path:
+    """The resumed run's directory, or a new one: runs/{exp_name}, or a generated name. A new run never writes into
+    an earlier run's directory."""
+    if args.resume:
+        return Path(args.resume).parent
+    run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{int(time.time())}")
+    if latest_checkpoint(run_dir):
+        fail(f"{run_dir} already holds a run; continue it with --resume {latest_checkpoint(run_dir)}, or pick another "
+             "--exp-name")
+    if any(run_dir.glob("events.out.tfevents.*")):
+        fail(f"{run_dir} already holds a run's TensorBoard logs (no checkpoint); pick another --exp-name")
+    return run_dir
 
 
-class Agent(nn.Module):
-    """Separate actor and critic MLPs; a Gaussian policy with a state-independent log-std."""
-
-    def __init__(self, envs):
-        super().__init__()
-        obs_dim = int(np.prod(envs.single_observation_space.shape))
-        act_dim = int(np.prod(envs.single_action_space.shape))
-        self.critic = mlp(obs_dim, 1, out_std=1.0)  # upstream leaves sqrt(2) here; the architecture says 1.0
-        self.actor_mean = mlp(obs_dim, act_dim, out_std=0.01 * np.sqrt(2))
-        self.actor_logstd = nn.Parameter(torch.ones(1, act_dim) * -0.5)
-
-    def get_value(self, x) -> torch.Tensor:
-        return self.critic(x)
-
-    def get_action(self, x, deterministic=False) -> torch.Tensor:
-        action_mean = self.actor_mean(x)
-        if deterministic:
-            return action_mean
-        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean))).sample()
-
-    def get_action_and_value(self, x, action=None):
-        action_mean = self.actor_mean(x)
-        probs = Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
-        if action is None:
-            action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+def warn_short_eval(args: Args, eval_envs):
+    horizon = eval_envs.max_episode_steps
+    if horizon is not None and args.num_eval_steps < horizon:
+        print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps ({horizon}): "
+              f"with partial resets off no eval episode can finish, so eval metrics stay empty. Use --num-eval-steps {horizon}.")
 
 
-# --------------------------------------------------------------------------------------------------------- Environments
-def video_trigger(step: int, num_steps: int, every: int) -> bool:
-    """RecordEpisode trigger: record the training rollouts of every `every`-th iteration (picklable for workers)."""
-    return (step // num_steps) % every == 0
+# -------------------------------------------------------------------------------------------------------- Environments
+def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, record: Optional[dict] = None):
+    """Training or evaluation envs, of one of two kinds with the same methods (reset, rollout, evaluate, close):
+    GPU simulation or a single CPU env in this process (LocalEnvs), or several CPU envs in worker processes, at most
+    one per core (EnvWorkerPool). `record`: what RecordEpisode saves (output_dir, save_video, save_trajectory)."""
+    from mani_skill.utils.gym_utils import find_max_episode_steps_value
+    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
+    try:
+        if backend == "gpu" or num_envs == 1:
+            env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
+            env = make_maniskill_env(args.env_id, num_envs, "physx_cuda" if backend == "gpu" else "physx_cpu",
+                                     env_kwargs, record)
+            envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
+            return LocalEnvs(envs, find_max_episode_steps_value(env), device)
+        max_workers = args.env_workers or len(os.sched_getaffinity(0))
+        workers = env_worker_count(num_envs, max_workers)
+        if workers < min(num_envs, max_workers):
+            print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
+                  f"process{'es' if workers > 1 else ''}, not {min(num_envs, max_workers)}, as each must hold as many "
+                  f"envs; an env count divisible by {max_workers} uses every core")
+        torch_seeds = [int(np.random.SeedSequence([args.seed, for_eval, w]).generate_state(1)[0]) for w in range(workers)]
+        return EnvWorkerPool(cpu_env_fns(args, num_envs, for_eval, record), torch_seeds, args.env_worker_timeout)
+    except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
+        if "not in supported modes" in str(e):
+            fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
+        raise
+
+
+def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[dict, bool, Optional[dict]]:
+    """gym.make's keyword arguments, whether terminations are ignored (no partial resets), RecordEpisode's arguments."""
+    ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
+    env_kwargs = dict(obs_mode="state", render_mode="rgb_array" if record and record["save_video"] else None,
+                      reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq)
+    if args.control_mode is not None:
+        env_kwargs["control_mode"] = args.control_mode
+    if not torch.cuda.is_available():
+        env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
+    if record is not None:
+        trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
+                                                         every=args.save_train_video_freq)
+        record = dict(record, save_video_trigger=trigger, trajectory_name="trajectory",
+                      max_steps_per_video=args.num_eval_steps if for_eval else args.num_steps)
+        if record["save_trajectory"]:
+            record.update(source_type="rl", source_desc=f"ppo.py, deterministic policy of {args.checkpoint}")
+    return env_kwargs, ignore_terminations, record
+
+
+def cpu_env_fns(args: Args, num_envs: int, for_eval: bool, record: Optional[dict] = None) -> list:
+    """A maker for each CPU env (one ManiSkill instance each); env i records into record's output_dir/env{i}."""
+    env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
+    return [functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id,
+                              record=record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}"))
+            for i in range(num_envs)]
 
 
 def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Optional[dict] = None):
@@ -312,255 +790,256 @@ def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
     return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
 
 
-class EnvBatch(gym.Env):
-    """One worker process's share of the CPU envs, stepped one after another (a SyncVectorEnv that resets an episode in
-    the step that ends it), seen by AsyncVectorEnv as one env with batched spaces. One process per core steps 16 envs
-    on 2 cores 30-40% faster than one process per env, which spend the difference switching between processes. A step's
-    info is one object, `info["batch"]`: the env indices whose episodes ended, their final observations and metrics.
-    `rollout` and `evaluate` run a whole rollout or evaluation in the worker (CPUVectorEnv's)."""
+def video_trigger(step: int, num_steps: int, every: int) -> bool:
+    """RecordEpisode trigger: record the training rollouts of every `every`-th iteration (picklable for workers)."""
+    return (step // num_steps) % every == 0
 
-    def __init__(self, env_fns, torch_seed: int):
-        from mani_skill.utils.gym_utils import find_max_episode_steps_value
 
-        in_trainer = mp.parent_process() is None  # AsyncVectorEnv's copy in the trainer only reads the spaces
-        if not in_trainer:
-            for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops us
-                signal.signal(signum, signal.SIG_IGN)
-            torch.set_num_threads(1)  # the other workers have the other cores
-            torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
-            torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
-        # in the trainer one env, to read the spaces from, that records nothing (its worker's env0 does)
-        fns = [functools.partial(env_fns[0], record=None)] if in_trainer else env_fns
-        self.envs = gym.vector.SyncVectorEnv(fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        self.single_observation_space = self.envs.single_observation_space
-        self.single_action_space = self.envs.single_action_space
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, len(env_fns))
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, len(env_fns))
-        self.metadata, self.render_mode = self.envs.metadata, self.envs.render_mode
-        self.max_episode_steps = find_max_episode_steps_value(self.envs.envs[0])
-        self.agent = None  # the worker's copy of the policy, made at its first rollout
+def env_worker_count(num_envs: int, max_workers: int) -> int:
+    """The most worker processes, up to max_workers, that share num_envs evenly."""
+    return max(d for d in range(1, min(num_envs, max_workers) + 1) if num_envs % d == 0)
 
-    def reset(self, *, seed=None, options=None):
-        obs, _ = self.envs.reset(seed=seed, options=options)  # env j gets seed + j
-        return obs, {}
 
-    def step(self, actions):
-        obs, reward, terminated, truncated, info = self.envs.step(actions)
-        ended = info.get("_final_info", np.zeros(len(obs), dtype=bool))
-        batch = SimpleNamespace(ended=ended)  # a plain object: AsyncVectorEnv would try to merge a dict's arrays
-        if ended.any():
-            batch.final_obs = obs.copy()
-            batch.final_obs[ended] = np.stack(info["final_obs"][ended])
-            batch.episode = {k: v for k, v in info["final_info"]["episode"].items() if not k.startswith("_")}
-        return obs, reward, terminated, truncated, dict(batch=batch)
+def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
+    space = envs.single_action_space
+    return (torch.as_tensor(space.low, dtype=torch.float32, device=device),
+            torch.as_tensor(space.high, dtype=torch.float32, device=device))
 
-    # The worker's side of CPUVectorEnv.rollout and .evaluate. What goes back is numpy arrays and floats: tensors would
-    # travel through the pipe as shared memory that outlives the call.
-    def load_policy(self, agent_state: dict) -> "Agent":
-        if self.agent is None:
-            self.agent = Agent(self)
-        self.agent.load_state_dict({k: torch.from_numpy(v) for k, v in agent_state.items()})
-        return self.agent
 
-    def rollout(self, agent_state: dict, next_obs: np.ndarray, next_done: np.ndarray, args: "Args", seed: int):
-        """collect_rollout over this worker's envs with a copy of the trainer's policy: the buffer's fields, the state
-        to continue from, the episode stats' sums and count, the seconds spent stepping."""
-        self.load_policy(agent_state)  # first: making the worker's copy draws from the RNG
-        torch.manual_seed(seed)  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
-        cpu = torch.device("cpu")
-        buf = Rollout.empty(args.num_steps, len(next_obs), self.single_observation_space.shape,
-                            self.single_action_space.shape, cpu)
-        next_obs, next_done, stats, step_time = collect_rollout(
-            self.agent, WorkerEnvs(self), buf, torch.from_numpy(next_obs), torch.from_numpy(next_done), args,
-            action_bounds(self, cpu), cpu)
-        parts = {f.name: getattr(buf, f.name).numpy() for f in fields(buf)}
-        sums = {k: float(v) for k, v in stats.sums.items()}
-        return parts, next_obs.numpy(), next_done.numpy(), sums, int(stats.count), step_time
+class LocalEnvs:
+    """Envs stepped in this process, seen as ManiSkillVectorEnv has them (torch in and out; at an episode's end
+    `final_observation`, `final_info["episode"]` and the `_final_info` mask): ManiSkill's GPU envs or one CPU env in the
+    trainer, or a CPU env worker's share of the CPU envs (CPUEnvs). `rollout` and `evaluate` run the algorithm's own
+    loops over them."""
 
-    def evaluate(self, agent_state: dict, num_eval_steps: int, seed: int) -> dict[str, float]:
-        return evaluate(self.load_policy(agent_state), WorkerEnvs(self), num_eval_steps, torch.device("cpu"), seed)
+    def __init__(self, envs, max_episode_steps: Optional[int], device):
+        self.envs, self.max_episode_steps, self.device = envs, max_episode_steps, device
+        self.num_envs = envs.num_envs
+        self.single_observation_space = envs.single_observation_space
+        self.single_action_space = envs.single_action_space
+
+    def reset(self, seed: int) -> torch.Tensor:
+        return self.envs.reset(seed=seed)[0].to(self.device)  # env i: seed + i
+
+    def rollout(self, agent, buf, next_obs, next_done, args: Args):
+        bounds = action_bounds(self, self.device)
+        return collect_rollout(agent, self.envs, buf, next_obs, next_done, args, bounds, self.device)
+
+    def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
+        return evaluate(agent, self.envs, num_eval_steps, self.device, seed)
+
+    def raw_step(self, actions) -> tuple:
+        """One step with no bookkeeping, for benchmarks: observations, rewards, terminations, truncations."""
+        return self.envs.step(actions)[:4]
 
     def close(self):
         self.envs.close()
 
 
-def merge_batch_infos(batches, obs: np.ndarray) -> dict:
-    """The workers' step infos (EnvBatch's) as one ManiSkillVectorEnv-style info over all envs; `obs` is the step's
-    (workers, envs per worker, ...) observations, which stand in as final observations of the episodes that go on."""
-    ended = [b for b in batches if b.ended.any()]
-    if not ended:
-        return {}
-    final_obs = np.concatenate([b.final_obs if b.ended.any() else part for b, part in zip(batches, obs)])
-    zeros = {k: np.zeros_like(v) for k, v in ended[0].episode.items()}
-    episode = {k: torch.from_numpy(np.concatenate([b.episode[k] if b.ended.any() else zeros[k] for b in batches]))
-               for k in zeros}
-    return dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode),
-                _final_info=torch.from_numpy(np.concatenate([b.ended for b in batches])))
+class CPUEnvs:
+    """A share of the CPU envs (one ManiSkill instance each, as CPU simulation has them), stepped one after another in
+    this process and seen as ManiSkillVectorEnv is: the envs of one CPU env worker."""
 
+    def __init__(self, env_fns):
+        self.envs = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.num_envs = len(env_fns)
+        self.single_observation_space = self.envs.single_observation_space
+        self.single_action_space = self.envs.single_action_space
 
-def batches_as_torch(obs, reward, terminated, truncated, batches):
-    """(workers, envs per worker, ...) numpy arrays and the workers' EnvBatch infos as one flat batch of torch tensors,
-    as ManiSkillVectorEnv.step returns them."""
-    info = merge_batch_infos(batches, obs)
-    obs, terminated, truncated = (torch.from_numpy(x.reshape((-1,) + x.shape[2:])) for x in (obs, terminated, truncated))
-    return obs, torch.from_numpy(reward.reshape(-1).astype(np.float32)), terminated, truncated, info
-
-
-class WorkerEnvs:
-    """An EnvBatch as collect_rollout sees envs, inside its worker: torch in and out, ManiSkill's info layout."""
-
-    def __init__(self, batch: EnvBatch):
-        self.batch = batch
-        self.single_action_space = batch.single_action_space
-
-    def reset(self, seed: int):
-        obs, info = self.batch.reset(seed=seed)  # env j: seed + j
-        return torch.from_numpy(obs), info
+    def reset(self, seed=None):
+        obs, _ = self.envs.reset(seed=seed)  # env j: seed + j
+        return torch.from_numpy(obs), {}
 
     def step(self, actions: torch.Tensor):
-        obs, reward, terminated, truncated, info = self.batch.step(actions.numpy())
-        return batches_as_torch(obs[None], reward[None], terminated[None], truncated[None], [info["batch"]])
+        obs, reward, terminated, truncated, info = self.envs.step(actions.numpy())
+        ended, ends = info.get("_final_info"), {}
+        if ended is not None and ended.any():  # SyncVectorEnv reset them in this step: obs holds their new episodes'
+            final_obs = obs.copy()
+            final_obs[ended] = np.stack(info["final_obs"][ended])
+            episode = {k: torch.from_numpy(v) for k, v in info["final_info"]["episode"].items() if not k.startswith("_")}
+            ends = dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode),
+                        _final_info=torch.from_numpy(ended))
+        return (torch.from_numpy(obs), torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(terminated),
+                torch.from_numpy(truncated), ends)
+
+    def close(self):
+        self.envs.close()
 
 
-def env_worker_count(num_envs: int, max_workers: int) -> int:
-    """The most worker processes, up to max_workers, that share num_envs evenly (each AsyncVectorEnv worker's batch
-    has one shape)."""
-    return max(d for d in range(1, min(num_envs, max_workers) + 1) if num_envs % d == 0)
-
-
+# --------------------------------------------------------------------------------------------- The CPU env worker pool
 class EnvWorkerError(RuntimeError):
     """A CPU env worker process died, hung or raised."""
 
 
-class CPUVectorEnv(gym.vector.VectorWrapper):
-    """An AsyncVectorEnv of EnvBatch workers, seen exactly as ManiSkillVectorEnv is seen on GPU: one flat batch of torch
-    tensors, and at an episode's end `final_observation`, `final_info["episode"]` metrics and the `_final_info` mask.
-    `rollout` and `evaluate` have every worker run a whole rollout or evaluation on its own envs (`groups[i]`, a slice
-    of the batch). A worker that dies, hangs past `timeout` seconds for one answer or raises becomes one EnvWorkerError
-    naming its index."""
+class EnvWorkerPool:
+    """CPU envs in worker processes, one per core. Each worker owns an equal share of the envs (LocalEnvs over CPUEnvs)
+    and runs the rollouts and evaluations over them itself, with a copy of the policy sent each time: nothing crosses
+    the pipes per step. A worker that dies, hangs past `timeout` seconds for one answer or raises becomes one
+    EnvWorkerError naming it."""
 
-    def __init__(self, env: gym.vector.AsyncVectorEnv, max_episode_steps: Optional[int], timeout: float):
-        super().__init__(env)
-        self.max_episode_steps, self.timeout, self.failed, self.pending = max_episode_steps, timeout, False, set()
-        self.single_observation_space = env.get_attr("single_observation_space")[0]
-        self.single_action_space = env.get_attr("single_action_space")[0]
-        self.per_worker = env.single_observation_space.shape[0]
-        self.groups = [slice(w * self.per_worker, (w + 1) * self.per_worker) for w in range(env.num_envs)]
-        self.observation_space = gym.vector.utils.batch_space(self.single_observation_space, self.num_envs)
-        self.action_space = gym.vector.utils.batch_space(self.single_action_space, self.num_envs)
-
-    @property
-    def num_envs(self) -> int:
-        return self.env.num_envs * self.per_worker
-
-    def reset(self, *, seed=None, options=None):
-        seeds = None if seed is None else [g.start + seed for g in self.groups]  # env i: seed + i
+    def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float):
+        start_fork_server()
+        context = mp.get_context("forkserver")
+        per_worker = len(env_fns) // len(torch_seeds)
+        self.groups = [slice(w * per_worker, (w + 1) * per_worker) for w in range(len(torch_seeds))]
+        self.num_envs, self.timeout, self.failed, self.pipes, self.processes = len(env_fns), timeout, False, [], []
+        for group, torch_seed in zip(self.groups, torch_seeds):
+            pipe, child_pipe = context.Pipe()
+            process = context.Process(target=env_worker, args=(child_pipe, env_fns[group], torch_seed), daemon=True)
+            process.start()
+            child_pipe.close()
+            self.pipes.append(pipe)
+            self.processes.append(process)
+        self.pending = set(range(len(self.groups)))  # workers whose answer is still to be read
         try:
-            self.env.reset_async(seed=seeds, options=options)
-            obs, _ = self.env.reset_wait(timeout=self.timeout)
-        except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
-            raise self._failure(e, None) from None
-        return torch.from_numpy(obs.reshape((self.num_envs,) + obs.shape[2:])), {}
+            spaces = self._answers()
+        except BaseException:
+            self.close()
+            raise
+        self.single_observation_space, self.single_action_space, self.max_episode_steps = spaces[0]
 
-    def step(self, actions):
-        for i, group in enumerate(self.groups):
-            self._send(i, ("step", actions[group].cpu().numpy()))
-        _, reward, terminated, truncated, infos = zip(*(self._recv(i) for i in range(len(self.groups))))
-        obs = np.stack([np.array(self.env.observations[i]) for i in range(len(self.groups))])  # shared memory
-        return batches_as_torch(obs, *(np.stack(x) for x in (reward, terminated, truncated)),
-                                [info["batch"] for info in infos])
+    def reset(self, seed: int) -> torch.Tensor:
+        self._send([("reset", seed + group.start) for group in self.groups])  # env i: seed + i
+        return torch.from_numpy(np.concatenate(self._answers()))
 
-    def rollout(self, agent, buf, next_obs, next_done, args):
-        """collect_rollout in every worker at once, each over its own envs with a copy of the policy, into `buf`. Only
-        the policy's weights go out and the experience comes back: stepping the workers from the trainer cost it ~1.2
-        ms of pipe and Python work per worker step, taken from the cores the simulation needs. The seeds come from the
-        trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
+    def rollout(self, agent, buf, next_obs, next_done, args: Args):
+        """collect_rollout in every worker at once, each over its own envs, into `buf`. The workers' seeds come from
+        the trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
         state, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
-        results = self._call_each("rollout", lambda i, group: (state, next_obs[group].cpu().numpy(),
-                                                                next_done[group].cpu().numpy(), args, seeds[i]))
-        next_obs, next_done, stats = next_obs.clone(), next_done.clone(), EpisodeStats()
-        for group, (parts, obs, done, sums, count, _) in zip(self.groups, results):
+        self._send([("rollout", (state, next_obs[group].cpu().numpy(), next_done[group].cpu().numpy(), args, seed))
+                    for group, seed in zip(self.groups, seeds)])
+        next_obs, next_done, stats, step_times = next_obs.clone(), next_done.clone(), EpisodeStats(), []
+        for group, (parts, obs, done, sums, count, step_time) in zip(self.groups, self._answers()):
             for name, value in parts.items():
                 getattr(buf, name)[:, group] = torch.from_numpy(value)
             next_obs[group], next_done[group] = torch.from_numpy(obs), torch.from_numpy(done)
             for k, v in sums.items():
                 stats.sums[k] += v
             stats.count += count
-        return next_obs, next_done, stats, float(np.mean([step_time for *_, step_time in results]))
+            step_times.append(step_time)
+        return next_obs, next_done, stats, float(np.mean(step_times))
 
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
         """evaluate() in every worker at once, over its own envs (env i reset with seed + i); the means over all their
         episodes."""
         state = policy_state(agent)
-        results = self._call_each("evaluate", lambda i, group: (state, num_eval_steps, seed + group.start))
+        self._send([("evaluate", (state, num_eval_steps, seed + group.start)) for group in self.groups])
+        results = self._answers()
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
-        means = {k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys}
-        return dict(means, num_episodes=total)
+        return dict({k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys},
+                    num_episodes=total)
 
-    def _call_each(self, method: str, args_of) -> list:
-        """EnvBatch.`method`(*args_of(i, group)) in each worker i at once; their results."""
-        for i, group in enumerate(self.groups):
-            self._send(i, ("_call", (method, args_of(i, group), {})))
-        return [self._recv(i) for i in range(len(self.groups))]
+    def raw_step(self, actions) -> tuple:
+        """One step of every worker's envs, waiting for all of them, for benchmarks: observations, rewards,
+        terminations, truncations."""
+        self._send([("raw_step", actions[group].cpu().numpy()) for group in self.groups])
+        return tuple(torch.from_numpy(np.concatenate(parts)) for parts in zip(*self._answers()))
 
-    # AsyncVectorEnv's step_async/step_wait and call_async/call_wait for one worker, over the same pipe protocol: a
-    # (command, data) goes out, (result, True) comes back, or (None, False) with the exception in error_queue.
-    def _send(self, i: int, message):
+    def _send(self, messages: list):
+        for worker, message in enumerate(messages):
+            try:
+                self.pipes[worker].send(message)
+            except OSError:  # its end of the pipe is gone: it died
+                raise self._failure(worker, None) from None
+            self.pending.add(worker)
+
+    def _answers(self) -> list:
+        return [self._answer(worker) for worker in range(len(self.pipes))]
+
+    def _answer(self, worker: int):
+        pipe = self.pipes[worker]
         try:
-            self.env.parent_pipes[i].send(message)
-        except Exception as e:
-            raise self._failure(e, i) from None
-        self.pending.add(i)
-
-    def _recv(self, i: int):
-        pipe = self.env.parent_pipes[i]
-        try:
-            if not pipe.poll(self.timeout):
-                raise mp.TimeoutError()
-            result, ok = pipe.recv()
-            self.pending.discard(i)
-            if not ok:
-                _, exctype, value, _ = self.env.error_queue.get(timeout=self.timeout)
-                raise exctype(value)
-        except Exception as e:  # EOFError, BrokenPipeError, TimeoutError or the worker's own exception
-            raise self._failure(e, i) from None
+            status, result = pipe.recv() if pipe.poll(self.timeout) else ("hung", None)
+        except (EOFError, OSError):
+            status, result = "died", None
+        if status != "ok":
+            raise self._failure(worker, result)
+        self.pending.discard(worker)
         return result
 
-    def _failure(self, error: Exception, worker: Optional[int]) -> EnvWorkerError:
+    def _failure(self, worker: int, error: Optional[str]) -> EnvWorkerError:
         self.failed = True
-        processes = self.env.processes
-        mp.connection.wait([p.sentinel for p in processes], timeout=1.0)  # a dying worker's exit code comes shortly
-        for i, process in enumerate(processes):
-            if process.exitcode is not None and process.exitcode != 0:
-                return EnvWorkerError(f"CPU env worker {i} (pid {process.pid}) died with exit code {process.exitcode}")
-        if isinstance(error, mp.TimeoutError):
-            pipes = self.env.parent_pipes
-            hung = worker if worker is not None else next((i for i, p in enumerate(pipes) if p and not p.poll()), None)
-            pid = "?" if hung is None else processes[hung].pid
-            return EnvWorkerError(f"CPU env worker {'?' if hung is None else hung} (pid {pid}) did not answer within "
-                                  f"{self.timeout:g}s (--env-worker-timeout)")
-        which = "a CPU env worker" if worker is None else f"CPU env worker {worker}"
-        return EnvWorkerError(f"{which} failed: {type(error).__name__}: {error}")
+        process = self.processes[worker]
+        name = f"CPU env worker {worker} (pid {process.pid})"
+        if error is not None:
+            return EnvWorkerError(f"{name} failed: {error}")
+        process.join(1.0)  # a dying worker's exit code comes shortly
+        if process.exitcode is not None:
+            return EnvWorkerError(f"{name} died with exit code {process.exitcode}")
+        return EnvWorkerError(f"{name} did not answer within {self.timeout:g}s (--env-worker-timeout)")
 
-    def close(self, **kwargs):
-        if not (self.failed or self.pending or self.env._state.value != "default"):
-            try:
-                return self.env.close()
-            except (EOFError, OSError):
-                pass  # a worker was killed from outside since its last step
-        # a failed or interrupted call leaves AsyncVectorEnv waiting on dead or busy workers: terminate them instead
-        for process in self.env.processes:
+    def close(self):
+        """Idle workers close their envs (RecordEpisode saves its files then) and exit; failed or busy ones are
+        killed."""
+        if not (self.failed or self.pending):
+            for pipe in self.pipes:
+                with contextlib.suppress(OSError):
+                    pipe.send(("close", None))
+            for process in self.processes:
+                process.join(self.timeout)
+        for process in self.processes:
             if process.is_alive():
                 process.kill()  # SIGKILL: a stopped or hung worker ignores SIGTERM
-        try:
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore")  # "close while waiting for step": that is the point
-                self.env.close(terminate=True)
-        except (EOFError, OSError):
-            pass  # the pipes of terminated workers are already gone
-        finally:
-            self.env.closed = True
+                process.join()
+        for pipe in self.pipes:
+            pipe.close()
+        self.pipes, self.processes = [], []
+
+
+def env_worker(pipe, env_fns: list, torch_seed: int):
+    """A CPU env worker's main loop: builds its envs, sends their spaces, then answers the trainer's commands
+    ("reset", "rollout", "evaluate", "raw_step") with ("ok", numpy arrays) until "close"; on an exception it answers
+    ("error", what was raised) and exits."""
+    for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops the workers
+        signal.signal(signum, signal.SIG_IGN)
+    torch.set_num_threads(1)  # the other workers have the other cores
+    torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
+    torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
+    envs = None
+    try:
+        from mani_skill.utils.gym_utils import find_max_episode_steps_value
+
+        batch = CPUEnvs(env_fns)
+        envs = LocalEnvs(batch, find_max_episode_steps_value(batch.envs.envs[0]), torch.device("cpu"))
+        agent = Agent(envs)  # the copy of the policy, made once: making it draws from the RNG
+        pipe.send(("ok", (envs.single_observation_space, envs.single_action_space, envs.max_episode_steps)))
+        while (message := pipe.recv())[0] != "close":
+            pipe.send(("ok", answer(envs, agent, *message)))
+    except Exception as e:  # EOFError included: the trainer is gone
+        with contextlib.suppress(OSError):
+            pipe.send(("error", f"{type(e).__name__}: {e}"))
+    finally:
+        if envs is not None:
+            envs.close()
+
+
+def answer(envs: LocalEnvs, agent, command: str, data):
+    """A worker's answer to one command, in numpy arrays and floats: tensors would travel through the pipe as shared
+    memory that outlives the call."""
+    if command == "reset":
+        return envs.reset(data).numpy()
+    if command == "raw_step":
+        return tuple(x.numpy() for x in envs.raw_step(torch.from_numpy(data)))
+    state, *data = data
+    agent.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
+    if command == "evaluate":
+        return envs.evaluate(agent, *data)
+    if command != "rollout":
+        raise ValueError(f"unknown command {command!r}")
+    next_obs, next_done, args, seed = data
+    torch.manual_seed(seed)  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
+    buf = Rollout.empty(args.num_steps, envs.num_envs, envs.single_observation_space.shape,
+                        envs.single_action_space.shape, envs.device)
+    next_obs, next_done, stats, step_time = envs.rollout(agent, buf, torch.from_numpy(next_obs),
+                                                         torch.from_numpy(next_done), args)
+    return ({f.name: getattr(buf, f.name).numpy() for f in fields(buf)}, next_obs.numpy(), next_done.numpy(),
+            {k: float(v) for k, v in stats.sums.items()}, int(stats.count), step_time)
+
+
+def policy_state(agent) -> dict[str, np.ndarray]:
+    """The agent's weights as numpy arrays, to send to the CPU env workers."""
+    return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
 
 
 def start_fork_server():
@@ -583,252 +1062,7 @@ def start_fork_server():
             signal.signal(signum, handler)
 
 
-def make_envs(args: Args, backend: str, num_envs: int, for_eval: bool, record: Optional[dict] = None):
-    """Training or evaluation envs. GPU, or a single CPU env: ManiSkillVectorEnv in this process. Several CPU envs:
-    worker processes, at most one per core, each stepping its share (CPUVectorEnv). Both return torch tensors in
-    ManiSkill's info layout, and collect_rollout and evaluate run over either: the training loop has one path.
-    `record`: what RecordEpisode saves (output_dir, save_video, save_trajectory); on CPU each env records into
-    output_dir/env{i}."""
-    from mani_skill.utils.gym_utils import find_max_episode_steps_value
-    from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-    ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
-    env_kwargs = dict(obs_mode="state", render_mode="rgb_array" if record and record["save_video"] else None,
-                      reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq)
-    if args.control_mode is not None:
-        env_kwargs["control_mode"] = args.control_mode
-    if not torch.cuda.is_available():
-        env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
-    if record is not None:
-        trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
-                                                         every=args.save_train_video_freq)
-        record = dict(record, save_video_trigger=trigger, trajectory_name="trajectory",
-                      max_steps_per_video=args.num_eval_steps if for_eval else args.num_steps)
-        if record["save_trajectory"]:
-            record.update(source_type="rl", source_desc=f"ppo.py, deterministic policy of {args.checkpoint}")
-    try:
-        if backend == "gpu" or num_envs == 1:
-            env = make_maniskill_env(args.env_id, num_envs, "physx_cuda" if backend == "gpu" else "physx_cpu",
-                                     env_kwargs, record)
-            envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
-            envs.max_episode_steps = find_max_episode_steps_value(env)  # as CPUVectorEnv has it
-            return envs
-        max_workers = args.env_workers or len(os.sched_getaffinity(0))
-        workers = env_worker_count(num_envs, max_workers)
-        if workers < min(num_envs, max_workers):
-            print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
-                  f"process{'es' if workers > 1 else ''}, "
-                  f"not {min(num_envs, max_workers)}, as each must hold as many envs; an env count divisible by "
-                  f"{max_workers} uses every core")
-        per_worker = num_envs // workers
-        env_fns = [functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id,
-                                     record=record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}"))
-                   for i in range(num_envs)]
-        fns = [functools.partial(EnvBatch, env_fns[w * per_worker:(w + 1) * per_worker],
-                                 torch_seed=int(np.random.SeedSequence([args.seed, for_eval, w]).generate_state(1)[0]))
-               for w in range(workers)]
-        start_fork_server()
-        async_envs = gym.vector.AsyncVectorEnv(fns, context="forkserver", daemon=True,
-                                               autoreset_mode=gym.vector.AutoresetMode.DISABLED)  # EnvBatch resets
-        return CPUVectorEnv(async_envs, async_envs.get_attr("max_episode_steps")[0], args.env_worker_timeout)
-    except AssertionError as e:
-        if "not in supported modes" in str(e):
-            fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
-        raise
-
-
-# -------------------------------------------------------------------------------------------------------------- Rollout
-@dataclass
-class Rollout:
-    """One iteration's experience, (num_steps, num_envs, ...) tensors on the training device."""
-
-    obs: torch.Tensor
-    actions: torch.Tensor
-    logprobs: torch.Tensor
-    rewards: torch.Tensor
-    dones: torch.Tensor  # dones[t] = 1: obs[t] begins a new episode
-    values: torch.Tensor
-    final_values: torch.Tensor  # V(final observation) of the episode that ended at step t, else 0
-
-    @classmethod
-    def empty(cls, num_steps, num_envs, obs_shape, act_shape, device):
-        z = functools.partial(torch.zeros, device=device)
-        return cls(z((num_steps, num_envs) + obs_shape), z((num_steps, num_envs) + act_shape), z(num_steps, num_envs),
-                   z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs))
-
-
-class EpisodeStats:
-    """Sums the episode metrics of finished episodes on the device (no sync per step); `means()` reads them once."""
-
-    def __init__(self):
-        self.sums, self.count = defaultdict(float), 0
-
-    def add(self, infos: dict):
-        if "final_info" not in infos:
-            return
-        done = infos["_final_info"]
-        for k, v in infos["final_info"]["episode"].items():
-            self.sums[k] = self.sums[k] + (v.float() * done).sum()
-        self.count = self.count + done.sum()
-
-    def means(self) -> dict[str, float]:
-        n = int(self.count)
-        return {k: float(v) / n for k, v in self.sums.items()} if n else {}
-
-
-def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
-    """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
-    the seconds spent stepping the envs. CPU env workers (CPUVectorEnv) each run this same function on their own envs
-    with a copy of the policy. The policy does not change during the rollout, so the values and log-probabilities are
-    computed afterwards, for the whole rollout at once: each step runs the actor only."""
-    if isinstance(envs, CPUVectorEnv):
-        return envs.rollout(agent, buf, next_obs, next_done, args)
-    stats, step_time = EpisodeStats(), 0.0
-    buf.final_values.zero_()
-    for step in range(args.num_steps):
-        buf.obs[step], buf.dones[step] = next_obs, next_done
-        with torch.no_grad():
-            buf.actions[step] = agent.get_action(next_obs)
-        step_start = time.perf_counter()
-        obs, reward, terminations, truncations, infos = envs.step(torch.clamp(buf.actions[step], *bounds))
-        step_time += time.perf_counter() - step_start
-        terminations = terminations.to(device)
-        next_obs, next_done = obs.to(device), (terminations | truncations.to(device)).float()
-        buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
-        if "final_info" in infos:
-            stats.add(infos)
-            bootstrap = infos["_final_info"].to(device)
-            if args.bootstrap_at_done == "truncated":
-                bootstrap = bootstrap & ~terminations
-            with torch.no_grad():
-                final_value = agent.get_value(infos["final_observation"].to(device)).view(-1)
-            buf.final_values[step] = torch.where(bootstrap, final_value, 0.0)
-    with torch.no_grad():
-        _, logprobs, _, values = agent.get_action_and_value(buf.obs.flatten(0, 1), buf.actions.flatten(0, 1))
-    buf.logprobs.copy_(logprobs.view_as(buf.logprobs))
-    buf.values.copy_(values.view_as(buf.values))
-    return next_obs, next_done, stats, step_time
-
-
-# ------------------------------------------------------------------------------------------------------------------ GAE
-def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda, finite_horizon_gae=False):
-    """Advantages and returns, (num_steps, num_envs). dones[t] = 1 when obs[t] begins a new episode; final_values[t] is
-    the bootstrap value of an episode that ended at step t (0 otherwise); next_value/next_done describe the step after."""
-    num_steps = rewards.shape[0]
-    advantages = torch.zeros_like(rewards)
-    lastgaelam = torch.zeros_like(next_value)
-    lam_coef_sum = reward_term_sum = value_term_sum = torch.zeros_like(next_value)
-    for t in reversed(range(num_steps)):
-        next_not_done = 1.0 - (next_done if t == num_steps - 1 else dones[t + 1])
-        next_values = next_value if t == num_steps - 1 else values[t + 1]
-        real_next_values = next_not_done * next_values + final_values[t]
-        if finite_horizon_gae:
-            # eq. 16's first line: sum_k lambda^k * (k+1-step return) - V(s_t), divided by sum_k lambda^k
-            lam_coef_sum = 1.0 + gae_lambda * lam_coef_sum * next_not_done
-            reward_term_sum = gae_lambda * gamma * reward_term_sum * next_not_done + lam_coef_sum * rewards[t]
-            value_term_sum = gae_lambda * gamma * value_term_sum * next_not_done + gamma * real_next_values
-            advantages[t] = (reward_term_sum + value_term_sum) / lam_coef_sum - values[t]
-        else:
-            delta = rewards[t] + gamma * real_next_values - values[t]
-            advantages[t] = lastgaelam = delta + gamma * gae_lambda * next_not_done * lastgaelam
-    return advantages, advantages + values
-
-
-# ----------------------------------------------------------------------------------------------------------- PPO update
-def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, args: Args):
-    """The clipped surrogate, the (optionally clipped) value loss and the entropy bonus; returns (loss, stats)."""
-    logratio = newlogprob - oldlogprob
-    ratio = logratio.exp()
-    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
-    newvalue = newvalue.view(-1)
-    v_loss_unclipped = (newvalue - returns) ** 2
-    if args.clip_vloss:
-        v_clipped = oldvalue + torch.clamp(newvalue - oldvalue, -args.clip_coef, args.clip_coef)
-        v_loss = 0.5 * torch.max(v_loss_unclipped, (v_clipped - returns) ** 2).mean()
-    else:
-        v_loss = 0.5 * v_loss_unclipped.mean()
-    entropy_loss = entropy.mean()
-    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
-    with torch.no_grad():
-        stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
-                     old_approx_kl=(-logratio).mean(),
-                     approx_kl=((ratio - 1) - logratio).mean(), clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
-    return loss, stats
-
-
-def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict[str, float], Optional[str]]:
-    """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl.
-    Returns the last minibatch's stats and the first quantity that became NaN/inf (loss, gradients, parameters)."""
-    b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
-    b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
-    b_logprobs, b_values = buf.logprobs.reshape(-1), buf.values.reshape(-1)
-    b_advantages, b_returns = advantages.reshape(-1), returns.reshape(-1)
-    clipfracs, stats = [], {}
-    no = functools.partial(torch.zeros, (), dtype=torch.bool, device=b_obs.device)
-    nonfinite = dict(loss=no(), gradients=no())  # flags kept on the device: no sync per minibatch
-    for _epoch in range(args.update_epochs):
-        perm = torch.randperm(args.batch_size, device=b_obs.device)
-        for start in range(0, args.batch_size, args.minibatch_size):
-            mb = perm[start:start + args.minibatch_size]
-            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
-            mb_adv = b_advantages[mb]
-            if args.norm_adv:
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
-            loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy, args)
-            clipfracs.append(stats["clipfrac"])
-            if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
-                break
-            optimizer.zero_grad()
-            loss.backward()
-            grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
-            nonfinite["loss"] |= ~torch.isfinite(loss)
-            nonfinite["gradients"] |= ~torch.isfinite(grad_norm)
-            optimizer.step()
-        else:
-            continue
-        break
-    y_pred, y_true = b_values, b_returns
-    var_y = y_true.var()
-    out = {k: float(v) for k, v in stats.items()}
-    out["clipfrac"] = float(torch.stack(clipfracs).mean())
-    out["explained_variance"] = float("nan") if var_y == 0 else float(1 - (y_true - y_pred).var() / var_y)
-    nonfinite["parameters"] = ~torch.stack([torch.isfinite(p).all() for p in agent.parameters()]).all()
-    diverged = next((k for k, bad in nonfinite.items() if bad), None)
-    return out, diverged
-
-
-# ----------------------------------------------------------------------------------------------------------- Evaluation
-def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[str, float]:
-    """Runs the deterministic policy (the Gaussian's mean) for num_eval_steps from a reset seeded with `seed`, so that
-    an evaluation reproduces; means over the episodes that finished. CPU env workers each run this same function on
-    their own envs with a copy of the policy."""
-    if isinstance(eval_envs, CPUVectorEnv):
-        return eval_envs.evaluate(agent, num_eval_steps, seed)
-    bounds = action_bounds(eval_envs, device)
-    obs, _ = eval_envs.reset(seed=seed)
-    stats = EpisodeStats()
-    for _ in range(num_eval_steps):
-        with torch.no_grad():
-            action = agent.get_action(obs.to(device), deterministic=True)
-        obs, _, _, _, infos = eval_envs.step(torch.clamp(action, *bounds))
-        stats.add(infos)
-    means = stats.means()
-    means["num_episodes"] = int(stats.count)
-    return means
-
-
-def policy_state(agent) -> dict[str, np.ndarray]:
-    """The agent's weights as numpy arrays, to send to the CPU env workers."""
-    return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
-
-
-def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
-    space = envs.single_action_space
-    return (torch.as_tensor(space.low, dtype=torch.float32, device=device),
-            torch.as_tensor(space.high, dtype=torch.float32, device=device))
-
-
-# ---------------------------------------------------------------------------------------------- Logging and checkpoints
+# ---------------------------------------------------------------------------- Checkpoints, evaluation outputs and logs
 def rng_state() -> dict:
     np_state = np.random.get_state()
     return dict(torch=torch.get_rng_state(), python=random.getstate(),
@@ -913,6 +1147,42 @@ def load_agent(agent, ckpt: dict, path: str, envs):
         fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode it was trained with")
 
 
+def latest_checkpoint(run_dir: Path) -> Optional[Path]:
+    """The newest checkpoint in run_dir: each is complete (written atomically), so this is the last good one."""
+    return max(run_dir.glob("*.pt"), key=lambda p: p.stat().st_mtime, default=None)
+
+
+def eval_output_dir(args: Args) -> Path:
+    """Where --evaluate writes its trajectories and videos: test_videos/ beside the checkpoint, as upstream."""
+    return Path(args.checkpoint).parent / "test_videos"
+
+
+def eval_recording(args: Args, run_dir: Optional[Path]) -> Optional[dict]:
+    """What RecordEpisode saves of the evaluation: videos (--capture-video) into the run's videos/ in training; with
+    --evaluate, videos and trajectories (--save-trajectory) into test_videos/ beside the checkpoint."""
+    trajectory = args.evaluate and args.save_trajectory
+    if not (args.capture_video or trajectory):
+        return None
+    out = eval_output_dir(args) if args.evaluate else run_dir / "videos"
+    return dict(output_dir=out, save_video=args.capture_video, save_trajectory=trajectory)
+
+
+def merge_env_trajectories(out: Path):
+    """On CPU each eval env records its own trajectory into out/env{i}: merge them into out/trajectory.h5 (+ .json)
+    with ManiSkill's own tool, then drop the parts."""
+    from mani_skill.trajectory.merge_trajectory import merge_trajectories
+
+    parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
+    if not parts:
+        return
+    merge_trajectories(str(out / "trajectory.h5"), parts)
+    for part in parts:
+        part.unlink()
+        part.with_suffix(".json").unlink()
+        if not any(part.parent.iterdir()):
+            part.parent.rmdir()
+
+
 class Logger:
     """TensorBoard scalars in the run directory (wandb syncs them with --track). A write that fails becomes a
     WriteError naming the event file; TensorBoard writes in a thread of its own and raises its failure at the next call."""
@@ -969,23 +1239,8 @@ def format_duration(seconds: float) -> str:
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
 
 
-def check_writable(run_dir: Path):
-    """Creates the run directory's parent and proves it writable; the run directory itself comes with the first file,
-    so a run that fails its checks leaves no empty one behind."""
-    try:
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
-        probe = run_dir.parent / f".write_test_{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        fail(f"cannot write the run directory {run_dir} ({e.strerror}); run from a writable directory")
-
-
-def warn_short_eval(args: Args, eval_envs):
-    horizon = eval_envs.max_episode_steps
-    if horizon is not None and args.num_eval_steps < horizon:
-        print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps ({horizon}): "
-              f"with partial resets off no eval episode can finish, so eval metrics stay empty. Use --num-eval-steps {horizon}.")
+# ------------------------------------------------------------------------------------------------------------- Signals
+STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # stop after the iteration: Ctrl-C, kill, Slurm's preemption notice
 
 
 class StopSignals:
@@ -1011,275 +1266,8 @@ class StopSignals:
             signal.signal(sig, handler)
 
 
-def flags_given(argv: list[str]) -> set[str]:
-    """The Args fields that the command line sets (--name, --name=value, --no-name), whatever the values."""
-    names = {f.name for f in fields(Args)}
-    given = set()
-    for token in argv:
-        if token.startswith("--"):
-            name = token[2:].split("=")[0].replace("-", "_")
-            given.add(name[3:] if name.startswith("no_") and name[3:] in names else name)
-    return given & names
-
-
-def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
-    """The checkpoint's args, overridden by the flags given on this command line."""
-    if cli.checkpoint or cli.evaluate:
-        fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
-    if "args" not in ckpt or "iteration" not in ckpt:
-        fail(f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
-             f"--checkpoint {path}")
-    names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
-    args = Args(**{k: v for k, v in ckpt["args"].items() if k in names})
-    for name in given & names:
-        setattr(args, name, getattr(cli, name))
-    args.resume, args.checkpoint = cli.resume, None
-    return args
-
-
-# ----------------------------------------------------------------------------------------------------------------- main
-def main(argv: Optional[list[str]] = None):
-    import tyro
-
-    argv = sys.argv[1:] if argv is None else argv
-    args = tyro.cli(Args, args=argv)
-    given = flags_given(argv)
-    ckpt = None
-    if args.resume:
-        ckpt = load_checkpoint(args.resume)
-        args = resumed_args(args, given, ckpt, args.resume)
-        given = {f.name for f in fields(Args)}  # the run's presets were applied when it started
-    args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
-    if args.resume and ckpt["iteration"] >= args.num_iterations:
-        fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
-             "--total-timesteps to train further")
-    envs = eval_envs = run_dir = None
-    try:
-        # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
-        with StopSignals(until="once the envs are built") as stop:
-            check_env_id(args.env_id)
-            if args.checkpoint:
-                ckpt = load_checkpoint(args.checkpoint)
-            if args.evaluate:
-                trajectory = eval_output_dir(args) / "trajectory.h5"
-                if args.save_trajectory and trajectory.exists():
-                    fail(f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
-                         "--no-save-trajectory")
-                check_writable(trajectory.parent)
-            else:
-                run_dir = run_directory(args)
-                check_writable(run_dir)
-            check_vulkan()
-
-            random.seed(args.seed)
-            np.random.seed(args.seed)
-            torch.manual_seed(args.seed)
-            torch.backends.cudnn.deterministic = args.torch_deterministic
-            # NaNs are caught after each update by the divergence check; validating every distribution only costs time
-            torch.distributions.Distribution.set_default_validate_args(False)
-            device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
-            if backend == "cpu":
-                torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
-
-            if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
-                train_videos = dict(output_dir=run_dir / "train_videos", save_video=True, save_trajectory=False)
-                envs = make_envs(args, backend, args.num_envs, for_eval=False,
-                                 record=train_videos if args.save_train_video_freq else None)
-            eval_envs = make_envs(args, backend, args.num_eval_envs, for_eval=True, record=eval_recording(args, run_dir))
-        if stop.signum is not None:
-            print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
-                  f"{nothing_lost(run_dir)}", file=sys.stderr)
-            sys.exit(128 + stop.signum)
-        warn_short_eval(args, eval_envs)
-        if args.evaluate:
-            return run_evaluation_only(args, eval_envs, ckpt, device)
-        train(args, run_dir, envs, eval_envs, ckpt, device, backend)
-    except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
-        print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
-        sys.exit(128 + signal.SIGINT)
-    except EnvWorkerError as e:
-        fail(str(e))
-    except WriteError as e:
-        fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
-    finally:
-        for e in (envs, eval_envs):
-            if e is not None:
-                e.close()
-
-
-def run_directory(args: Args) -> Path:
-    """The resumed run's directory, or a new one: runs/{exp_name}, or a generated name. A new run never writes into
-    an earlier run's directory."""
-    if args.resume:
-        return Path(args.resume).parent
-    run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{int(time.time())}")
-    if latest_checkpoint(run_dir):
-        fail(f"{run_dir} already holds a run; continue it with --resume {latest_checkpoint(run_dir)}, or pick another "
-             "--exp-name")
-    if any(run_dir.glob("events.out.tfevents.*")):
-        fail(f"{run_dir} already holds a run's TensorBoard logs (no checkpoint); pick another --exp-name")
-    return run_dir
-
-
-def latest_checkpoint(run_dir: Path) -> Optional[Path]:
-    """The newest checkpoint in run_dir: each is complete (written atomically), so this is the last good one."""
-    return max(run_dir.glob("*.pt"), key=lambda p: p.stat().st_mtime, default=None)
-
-
-def eval_output_dir(args: Args) -> Path:
-    """Where --evaluate writes its trajectories and videos: test_videos/ beside the checkpoint, as upstream."""
-    return Path(args.checkpoint).parent / "test_videos"
-
-
-def eval_recording(args: Args, run_dir: Optional[Path]) -> Optional[dict]:
-    """What RecordEpisode saves of the evaluation: videos (--capture-video) into the run's videos/ in training; with
-    --evaluate, videos and trajectories (--save-trajectory) into test_videos/ beside the checkpoint."""
-    trajectory = args.evaluate and args.save_trajectory
-    if not (args.capture_video or trajectory):
-        return None
-    out = eval_output_dir(args) if args.evaluate else run_dir / "videos"
-    return dict(output_dir=out, save_video=args.capture_video, save_trajectory=trajectory)
-
-
-def merge_env_trajectories(out: Path):
-    """On CPU each eval env records its own trajectory into out/env{i}: merge them into out/trajectory.h5 (+ .json)
-    with ManiSkill's own tool, then drop the parts."""
-    from mani_skill.trajectory.merge_trajectory import merge_trajectories
-
-    parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
-    if not parts:
-        return
-    merge_trajectories(str(out / "trajectory.h5"), parts)
-    for part in parts:
-        part.unlink()
-        part.with_suffix(".json").unlink()
-        if not any(part.parent.iterdir()):
-            part.parent.rmdir()
-
-
 def nothing_lost(run_dir: Optional[Path]) -> str:
     return f"the checkpoints already in {run_dir} are intact" if run_dir and run_dir.exists() else "nothing was written"
-
-
-def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
-    agent = Agent(eval_envs).to(device)
-    load_agent(agent, ckpt, args.checkpoint, eval_envs)
-    agent.eval()
-    metrics = evaluate(agent, eval_envs, args.num_eval_steps, device, seed=args.seed)
-    print(json.dumps(metrics, indent=2))
-    if args.save_trajectory:
-        eval_envs.close()  # RecordEpisode writes the trajectories as it closes
-        merge_env_trajectories(eval_output_dir(args))
-        print(f"wrote the evaluation trajectories to {eval_output_dir(args) / 'trajectory.h5'}")
-    out = Path(args.checkpoint).with_suffix(".eval.json")
-    report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
-    write_atomically(out, report.encode())
-    print(f"wrote {out}")
-
-
-def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
-    agent = Agent(envs).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
-    completed, global_step = 0, 0  # completed iterations, and their env steps
-    if ckpt is not None:  # --checkpoint: the weights only, for a new run with a fresh optimizer
-        load_agent(agent, ckpt, args.resume or args.checkpoint, envs)
-    if args.resume:
-        completed, global_step = ckpt["iteration"], ckpt["global_step"]
-        if "optimizer" in ckpt:
-            optimizer.load_state_dict(ckpt["optimizer"])
-            optimizer.param_groups[0]["lr"] = args.learning_rate  # the saved one would override a new --learning-rate
-        if "rng" in ckpt:
-            set_rng_state(ckpt["rng"])
-    if args.track:
-        try:
-            import wandb
-        except ImportError:
-            fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)
-    print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
-          f"{args.num_envs} envs, device {device}, iterations {completed + 1}..{args.num_iterations} of {args.batch_size} steps")
-
-    obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
-    buf = Rollout.empty(args.num_steps, args.num_envs, obs_shape, act_shape, device)
-    bounds = action_bounds(envs, device)
-    next_obs, _ = envs.reset(seed=args.seed + global_step)  # a resumed run starts fresh episodes
-    next_obs, next_done = next_obs.to(device), torch.zeros(args.num_envs, device=device)
-    eval_success, start_time, start_step = float("nan"), time.time(), global_step
-    evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
-    # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
-    rollout_threads = torch.get_num_threads()
-    update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
-
-    def checkpoint(name, evaluated=False):
-        save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs, evaluated)
-        return run_dir / name
-
-    def evaluate_and_checkpoint(name):
-        nonlocal eval_success
-        agent.eval()
-        metrics = evaluate(agent, eval_envs, args.num_eval_steps, device, seed=args.seed + global_step)
-        logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
-        eval_success = metrics.get("success_once", float("nan"))
-        if args.save_model:
-            checkpoint(name, evaluated=True)
-
-    def stop_with_checkpoint(reason: str, code):
-        path = checkpoint("last_ckpt.pt")
-        logger.close()
-        print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
-        print(f"resume with: python {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
-        sys.exit(code)
-
-    # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
-    with Logger(run_dir, purge_step=global_step + 1 if args.resume else None) as logger, StopSignals() as stop:
-        logger.text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
-        try:
-            for iteration in range(completed + 1, args.num_iterations + 1):
-                if (iteration - 1) % args.eval_freq == 0 and not (iteration == completed + 1 and evaluated_already):
-                    evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
-                if args.anneal_lr:
-                    optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate
-
-                rollout_start = time.time()
-                agent.eval()
-                next_obs, next_done, episode_stats, step_time = collect_rollout(agent, envs, buf, next_obs, next_done, args,
-                                                                               bounds, device)
-                with torch.no_grad():
-                    next_value = agent.get_value(next_obs).view(-1)
-                    advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value,
-                                                      next_done, args.gamma, args.gae_lambda, args.finite_horizon_gae)
-                rollout_time = time.time() - rollout_start
-
-                update_start = time.time()
-                agent.train()
-                torch.set_num_threads(update_threads)
-                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
-                torch.set_num_threads(rollout_threads)
-                update_time = time.time() - update_start
-                if diverged:
-                    fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
-                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
-                         "--learning-rate or --reward-scale")
-                completed, global_step = iteration, global_step + args.batch_size
-
-                elapsed = time.time() - start_time
-                sps = int((global_step - start_step) / elapsed)
-                logger.scalars("train", episode_stats.means(), global_step)
-                logger.scalars("losses", losses, global_step)
-                logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
-                               global_step)
-                eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
-                print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-                      f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
-                if stop.signum is not None:
-                    stop_with_checkpoint(f"stopped by {signal.Signals(stop.signum).name}", 128 + stop.signum)
-        except EnvWorkerError as e:
-            stop_with_checkpoint(str(e), 1)
-        evaluate_and_checkpoint("final_ckpt.pt")
-    print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once {eval_success:.2f}"
-          + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
 
 
 if __name__ == "__main__":

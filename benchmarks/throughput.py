@@ -5,10 +5,10 @@
 This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the two figures are taken
 in turns, in one process, over the same envs (same backend, num_envs, wrappers and reconfiguration as ppo.py builds):
 
-- raw: `--raw-steps` env steps of random actions through envs.step, which on CPU sends every worker its actions and
-  waits for all of them at every step, as gymnasium's AsyncVectorEnv does.
-- training: one ppo.py iteration built from ppo.py's own functions as train() calls them (collect_rollout,
-  compute_gae, ppo_update with every core, and evaluate at iteration 1, every --eval-freq and after the last), so the
+- raw: `--raw-steps` env steps of random actions through envs.raw_step, which on CPU sends every worker its actions
+  and waits for all of them at every step, as gymnasium's AsyncVectorEnv does.
+- training: one ppo.py iteration built from ppo.py's own functions as train() calls them (envs.rollout, compute_gae,
+  ppo_update with every core, and eval_envs.evaluate at iteration 1, every --eval-freq and after the last), so the
   periodic evaluation is included; start-up, TensorBoard writes and checkpoints are not.
 
 and this repeats `--iterations` times (the default 50 evaluates 3 times, near a full run's share). Printed: SPS of
@@ -46,8 +46,8 @@ def main():
     torch.distributions.Distribution.set_default_validate_args(False)
     if backend == "cpu":
         torch.set_num_threads(1)
-    envs = ppo.make_envs(args, backend, args.num_envs, for_eval=False)
-    eval_envs = ppo.make_envs(args, backend, args.num_eval_envs, for_eval=True)
+    envs = ppo.make_envs(args, backend, args.num_envs, device, for_eval=False)
+    eval_envs = ppo.make_envs(args, backend, args.num_eval_envs, device, for_eval=True)
     try:
         report(opts, args, backend, device, envs, eval_envs)
     finally:
@@ -60,10 +60,9 @@ def report(opts, args, backend, device, envs, eval_envs):
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     buf = ppo.Rollout.empty(args.num_steps, args.num_envs, envs.single_observation_space.shape,
                             envs.single_action_space.shape, device)
-    bounds = ppo.action_bounds(envs, device)
-    low, high = bounds
+    low, high = ppo.action_bounds(envs, device)
     random_actions = lambda n: low + (high - low) * torch.rand((n,) + low.shape, device=device)  # noqa: E731
-    next_obs, _ = envs.reset(seed=args.seed)
+    next_obs = envs.reset(seed=args.seed).to(device)
     next_done = torch.zeros(args.num_envs, device=device)
     rollout_threads = torch.get_num_threads()
     update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
@@ -78,16 +77,15 @@ def report(opts, args, backend, device, envs, eval_envs):
 
     def raw():
         for _ in range(raw_iters):
-            obs, _, term, trunc, _ = envs.step(random_actions(args.num_envs))
+            obs, _, term, trunc = envs.raw_step(random_actions(args.num_envs))
         return obs.to(device), (term | trunc).to(device).float()
 
     def iteration(it):
         nonlocal next_obs, next_done
         if (it - 1) % args.eval_freq == 0:
-            timed("eval", lambda: ppo.evaluate(agent, eval_envs, args.num_eval_steps, device, args.seed))
+            timed("eval", lambda: eval_envs.evaluate(agent, args.num_eval_steps, args.seed))
         agent.eval()
-        next_obs, next_done, _, step_time = timed("rollout", lambda: ppo.collect_rollout(
-            agent, envs, buf, next_obs, next_done, args, bounds, device))
+        next_obs, next_done, _, step_time = timed("rollout", lambda: envs.rollout(agent, buf, next_obs, next_done, args))
         seconds["env_step"] += step_time
         with torch.no_grad():
             advantages, returns = timed("rollout", lambda: ppo.compute_gae(
@@ -102,7 +100,7 @@ def report(opts, args, backend, device, envs, eval_envs):
     for it in range(1, opts.iterations + 1):
         next_obs, next_done = timed("raw", raw)
         iteration(it)
-    timed("eval", lambda: ppo.evaluate(agent, eval_envs, args.num_eval_steps, device, args.seed))  # train() ends with one
+    timed("eval", lambda: eval_envs.evaluate(agent, args.num_eval_steps, args.seed))  # train() ends with one
 
     raw_steps = opts.iterations * raw_iters * args.num_envs
     train_time = seconds["rollout"] + seconds["update"] + seconds["eval"]

@@ -99,7 +99,7 @@ MULTI = ["--num-envs", "4", "--env-workers", "2", "--total-timesteps", "400", "-
 
 @pytest.fixture(scope="session")
 def trained_multi(tmp_path_factory) -> TrainedRun:
-    """num_envs 4 in 2 env worker processes of 2 envs (the AsyncVectorEnv path), no video: 2 iterations of 200 steps."""
+    """num_envs 4 in 2 env worker processes of 2 envs (the EnvWorkerPool path), no video: 2 iterations of 200 steps."""
     return _train(tmp_path_factory, "multi", MULTI)
 
 

@@ -1,8 +1,15 @@
-"""Environment setup: how CPU envs are shared among worker processes, that the batched workers are seen exactly as
-one process per env would be, and that the rollouts the workers run themselves are the trainer's policy on its envs."""
+"""The envs seam: how CPU envs are shared among worker processes, that a worker's batch of envs is seen exactly as
+one env per process would be, that the rollouts and evaluations the workers run themselves are the trainer's policy on
+its envs, and the pool's protocol: a worker that dies, hangs or raises becomes one EnvWorkerError naming it."""
 
+import functools
+import os
+import re
+import signal
+import time
 from types import SimpleNamespace
 
+import gymnasium as gym
 import numpy as np
 import pytest
 import torch
@@ -19,36 +26,13 @@ def test_env_worker_count_shares_the_envs_evenly(num_envs, max_workers, expected
     assert num_envs % workers == 0 and workers <= max_workers
 
 
-def test_merge_batch_infos_of_workers_whose_episodes_did_not_all_end():
-    obs = np.arange(2 * 3 * 2, dtype=np.float32).reshape(2, 3, 2)  # 2 workers of 3 envs, 2-dim observations
-    ended = np.array([False, True, False])
-    final_obs = obs[1].copy()
-    final_obs[1] = -1.0
-    batches = [SimpleNamespace(ended=np.zeros(3, dtype=bool)),
-               SimpleNamespace(ended=ended, final_obs=final_obs,
-                               episode=dict(success_once=np.array([False, True, False]),
-                                            return_=np.array([0.0, 2.5, 0.0], dtype=np.float32)))]
-    info = ppo.merge_batch_infos(batches, obs)
-    assert info["_final_info"].tolist() == [False, False, False, False, True, False]
-    expected_final = obs.reshape(6, 2).copy()
-    expected_final[4] = -1.0
-    assert torch.equal(info["final_observation"], torch.from_numpy(expected_final))
-    assert info["final_info"]["episode"]["success_once"].tolist() == [False] * 4 + [True, False]
-    assert info["final_info"]["episode"]["return_"].tolist() == [0.0] * 4 + [2.5, 0.0]
-
-
-def test_merge_batch_infos_without_an_ended_episode_is_empty():
-    batches = [SimpleNamespace(ended=np.zeros(2, dtype=bool))] * 3
-    assert ppo.merge_batch_infos(batches, np.zeros((3, 2, 4), dtype=np.float32)) == {}
-
-
 def make_pushcube(env_workers: int, for_eval: bool = False, **kwargs):
     """4 PushCube-v1 CPU envs (training or eval) in `env_workers` processes."""
     args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, num_eval_envs=4,
                                               env_workers=env_workers, capture_video=False, **kwargs),
                                      cuda_available=False)
-    envs = ppo.make_envs(args, backend, 4, for_eval=for_eval)
-    assert envs.num_envs == 4 and envs.env.num_envs == env_workers == len(envs.groups)
+    envs = ppo.make_envs(args, backend, 4, torch.device("cpu"), for_eval=for_eval)
+    assert envs.num_envs == 4 and len(envs.processes) == env_workers == len(envs.groups)
     return args, envs
 
 
@@ -56,40 +40,84 @@ def _episode(env_workers: int, steps: int):
     """Seeded reset and `steps` fixed random actions through 4 PushCube-v1 CPU envs in `env_workers` processes."""
     _, envs = make_pushcube(env_workers)
     try:
-        obs, _ = envs.reset(seed=11)
+        obs = envs.reset(seed=11)
         actions = torch.rand((steps, 4) + envs.single_action_space.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
         trace = [obs]
         for t in range(steps):
-            obs, reward, term, trunc, info = envs.step(actions[t])
-            trace += [obs, reward, term, trunc]
-        return trace, info, envs.max_episode_steps, envs.single_observation_space
+            trace += envs.raw_step(actions[t])
+        return trace, envs.max_episode_steps, envs.single_observation_space
     finally:
         envs.close()
 
 
 def test_batched_env_workers_match_one_process_per_env():
     """The whole first episode (PushCube-v1's 50 steps, ending in truncation) is identical whether 4 envs run in 4
-    processes or 2 processes of 2: observations, rewards, episode ends, final observations and episode metrics. (The
-    next episodes' initial states are not: unseeded resets draw from each worker process's torch RNG.)"""
-    one_each, info_one, horizon, space = _episode(env_workers=4, steps=50)
-    batched, info_batched, _, space_batched = _episode(env_workers=2, steps=50)
+    processes or 2 processes of 2: observations, rewards, terminations and truncations. (The next episodes' initial
+    states are not: unseeded resets draw from each worker process's torch RNG.)"""
+    one_each, horizon, space = _episode(env_workers=4, steps=50)
+    batched, _, space_batched = _episode(env_workers=2, steps=50)
     assert horizon == 50 and space == space_batched and space.shape == one_each[0].shape[1:]
     next_initial = -4  # the observation returned by the 50th step: the auto-reset's
     for i, (a, b) in enumerate(zip(one_each, batched, strict=True)):
         assert torch.equal(a, b) or i == len(batched) + next_initial, i
-    assert info_one["_final_info"].all() and torch.equal(info_one["_final_info"], info_batched["_final_info"])
-    assert torch.equal(info_one["final_observation"], info_batched["final_observation"])
-    assert not torch.equal(info_batched["final_observation"], batched[next_initial]), "not the reset's"
-    assert info_one["final_info"]["episode"].keys() == info_batched["final_info"]["episode"].keys()
-    for k, v in info_one["final_info"]["episode"].items():
-        assert torch.equal(v, info_batched["final_info"]["episode"][k]), k
+    assert batched[-1].all() and not batched[-2].any()  # every episode truncated at step 50, none terminated
+
+
+class CountingEnv(gym.Env):
+    """Observation [env id, step in episode]; the episode ends at step `length` (terminated or truncated) with
+    ManiSkill's episode metrics in info["episode"], as CPUGymWrapper reports them."""
+
+    observation_space = gym.spaces.Box(-100, 100, shape=(2,))
+    action_space = gym.spaces.Box(-1, 1, shape=(1,))
+
+    def __init__(self, env_id: int, length: int, truncates: bool):
+        self.env_id, self.length, self.truncates, self.t = env_id, length, truncates, 0
+
+    def obs(self):
+        return np.array([self.env_id, self.t], dtype=np.float32)
+
+    def reset(self, *, seed=None, options=None):
+        self.t = 0
+        return self.obs(), {}
+
+    def step(self, action):
+        self.t += 1
+        end = self.t == self.length
+        info = dict(episode=dict(success_once=self.env_id == 1, return_=np.float32(10 * self.env_id + self.t))) if end else {}
+        return self.obs(), float(self.env_id), end and not self.truncates, end and self.truncates, info
+
+
+def test_cpu_envs_report_episode_ends_as_maniskill_does():
+    """CPUEnvs (a worker's envs, stepped in turn, reset in the step that ends an episode) in ManiSkillVectorEnv's
+    layout: torch tensors, and at an episode's end its final observation (not the new episode's first), its metrics
+    and the _final_info mask; nothing when no episode ended."""
+    envs = ppo.CPUEnvs([functools.partial(CountingEnv, 0, 2, False), functools.partial(CountingEnv, 1, 3, True)])
+    obs, _ = envs.reset(seed=0)
+    assert torch.equal(obs, torch.tensor([[0.0, 0.0], [1.0, 0.0]]))
+    steps = [envs.step(torch.zeros(2, 1)) for _ in range(3)]
+    obs, reward, terminated, truncated, info = steps[0]
+    assert info == {} and torch.equal(obs, torch.tensor([[0.0, 1.0], [1.0, 1.0]]))
+    assert reward.dtype == torch.float32 and reward.tolist() == [0.0, 1.0]
+    obs, _, terminated, truncated, info = steps[1]  # env 0 terminates: reset in the same step
+    assert terminated.tolist() == [True, False] and truncated.tolist() == [False, False]
+    assert info["_final_info"].tolist() == [True, False]
+    assert torch.equal(obs, torch.tensor([[0.0, 0.0], [1.0, 2.0]]))  # env 0 already in its next episode
+    assert torch.equal(info["final_observation"], torch.tensor([[0.0, 2.0], [1.0, 2.0]]))
+    assert info["final_info"]["episode"]["success_once"][0].item() is False
+    assert info["final_info"]["episode"]["return_"][0].item() == 2.0
+    obs, _, terminated, truncated, info = steps[2]  # env 1 truncates
+    assert terminated.tolist() == [False, False] and truncated.tolist() == [False, True]
+    assert info["_final_info"].tolist() == [False, True]
+    assert torch.equal(info["final_observation"], torch.tensor([[0.0, 1.0], [1.0, 3.0]]))
+    assert info["final_info"]["episode"]["success_once"][1].item() is True
+    assert info["final_info"]["episode"]["return_"][1].item() == 13.0
 
 
 @pytest.fixture(scope="module")
 def worker_rollouts():
     """Two rollouts of 60 steps (PushCube-v1 truncates at 50) in 2 workers of 2 envs with one policy from the same
     seeded reset and trainer seed, a third with another trainer seed, then the first one's actions replayed through
-    envs.step from the same reset."""
+    the workers' envs from the same reset."""
     args, envs = make_pushcube(2, num_steps=60, reward_scale=0.5)
     try:
         torch.manual_seed(0)
@@ -100,14 +128,14 @@ def worker_rollouts():
         def rollout(trainer_seed):
             buf = ppo.Rollout.empty(args.num_steps, 4, envs.single_observation_space.shape,
                                     envs.single_action_space.shape, "cpu")
-            obs, _ = envs.reset(seed=11)
+            obs = envs.reset(seed=11)
             torch.manual_seed(trainer_seed)
-            out = ppo.collect_rollout(agent, envs, buf, obs, torch.zeros(4), args, bounds, "cpu")
+            out = envs.rollout(agent, buf, obs, torch.zeros(4), args)
             return SimpleNamespace(buf=buf, initial=obs, out=out)
 
         first, again, other = rollout(0), rollout(0), rollout(1)
-        obs, _ = envs.reset(seed=11)
-        replayed = [envs.step(torch.clamp(first.buf.actions[t], *bounds))[:2] for t in range(args.num_steps)]
+        envs.reset(seed=11)
+        replayed = [envs.raw_step(torch.clamp(first.buf.actions[t], *bounds))[:2] for t in range(args.num_steps)]
         return SimpleNamespace(agent=agent, first=first, again=again, other=other, replayed=replayed)
     finally:
         envs.close()
@@ -150,25 +178,52 @@ def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):
     assert not torch.equal(first.actions, other.actions)
 
 
-def test_evaluation_in_the_workers_matches_stepping_them_from_the_trainer():
-    """evaluate() over CPU workers (each evaluating its own envs with a copy of the policy) gives the metrics that
-    stepping the same envs with the same deterministic policy from the trainer gives, over every env's episode."""
+def test_evaluation_in_the_workers_matches_the_same_envs_in_process():
+    """evaluate() in 2 CPU workers (each evaluating its own envs with a copy of the policy) gives the metrics that
+    evaluating the same 4 envs in this process gives, over every env's episode."""
     args, eval_envs = make_pushcube(2, for_eval=True)
+    torch.manual_seed(0)
+    agent = ppo.Agent(eval_envs)
     try:
-        torch.manual_seed(0)
-        agent = ppo.Agent(eval_envs)
-        in_workers = ppo.evaluate(agent, eval_envs, args.num_eval_steps, "cpu", seed=3)
-        obs, _ = eval_envs.reset(seed=3)
-        stats, bounds = ppo.EpisodeStats(), ppo.action_bounds(eval_envs, "cpu")
-        for _ in range(args.num_eval_steps):
-            with torch.no_grad():
-                action = agent.get_action(obs, deterministic=True)
-            obs, _, _, _, infos = eval_envs.step(torch.clamp(action, *bounds))
-            stats.add(infos)
+        in_workers = eval_envs.evaluate(agent, args.num_eval_steps, seed=3)
     finally:
         eval_envs.close()
-    assert in_workers["num_episodes"] == int(stats.count) == 4
-    expected = stats.means()
-    assert in_workers.keys() - {"num_episodes"} == expected.keys() and "success_once" in expected
+    local = ppo.LocalEnvs(ppo.CPUEnvs(ppo.cpu_env_fns(args, 4, for_eval=True)), 50, torch.device("cpu"))
+    try:
+        expected = local.evaluate(agent, args.num_eval_steps, seed=3)
+    finally:
+        local.close()
+    assert in_workers["num_episodes"] == expected["num_episodes"] == 4
+    assert in_workers.keys() == expected.keys() and "success_once" in expected
     for k, v in expected.items():
         assert in_workers[k] == pytest.approx(v, rel=1e-6), k
+
+
+# ---------------------------------------------------------------------------------------- the pool's failures
+def test_a_worker_that_raises_is_named_and_the_pool_closes():
+    args, envs = make_pushcube(2, num_steps=5)
+    processes = list(envs.processes)
+    try:
+        buf = ppo.Rollout.empty(5, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu")
+        wrong_obs = torch.zeros(4, 3)  # not PushCube-v1's observation size: collect_rollout raises in the workers
+        with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 0 \(pid {processes[0].pid}\) failed: RuntimeError"):
+            envs.rollout(ppo.Agent(envs), buf, wrong_obs, torch.zeros(4), args)
+    finally:
+        envs.close()
+    assert not any(p.is_alive() for p in processes)
+
+
+@pytest.mark.parametrize("sig, message", [(signal.SIGKILL, "died with exit code -9"),
+                                          (signal.SIGSTOP, "did not answer within 2s (--env-worker-timeout)")])
+def test_a_worker_that_dies_or_hangs_is_named_and_the_pool_closes(sig, message):
+    _, envs = make_pushcube(2, env_worker_timeout=2.0)
+    processes = list(envs.processes)
+    try:
+        os.kill(processes[1].pid, sig)
+        start = time.time()
+        with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 1 \(pid {processes[1].pid}\) {re.escape(message)}"):
+            envs.reset(seed=0)
+        assert time.time() - start < 10
+    finally:
+        envs.close()
+    assert not any(p.is_alive() for p in processes)

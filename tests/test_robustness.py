@@ -28,7 +28,7 @@ from conftest import PPO_PATH, Result, assert_user_error, read_scalars, run_dirs
 
 BASE = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-eval-envs", "1", "--num-steps", "50",
         "--num-minibatches", "2", "--no-capture-video"]
-WORKERS = BASE + ["--num-envs", "2", "--env-workers", "2"]  # one env worker process per env: the CPUVectorEnv path
+WORKERS = BASE + ["--num-envs", "2", "--env-workers", "2"]  # one env worker process per env: the EnvWorkerPool path
 BATCH = 100  # 2 envs * 50 steps
 # A and B of the resume tests: 4 iterations, a checkpoint before each (ckpt_<k+1>.pt holds k completed iterations)
 RESUME_ARGS = WORKERS + ["--total-timesteps", "400", "--eval-freq", "1", "--seed", "5", "--anneal-lr"]
