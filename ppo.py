@@ -1043,12 +1043,8 @@ def policy_state(agent) -> dict[str, np.ndarray]:
 
 
 def start_fork_server():
-    """Starts multiprocessing's fork server with ManiSkill imported, so that each env worker is forked with it instead
-    of importing it again (1.8 s each), and starts it and the resource tracker with SIGINT and SIGTERM ignored, which
-    they keep across exec and pass on to every env worker: a Ctrl-C (sent to the whole process group) while the fork
-    server imports would otherwise kill it with a traceback, and a SIGTERM to every process (Slurm, `timeout`) would
-    kill the workers of the iteration the trainer is finishing. The trainer keeps its own handlers, and stops the rest
-    (they also exit when it dies: their pipes close)."""
+    """Starts multiprocessing's fork server with ManiSkill imported (each env worker is forked from it, not importing it
+    again), and it and the resource tracker with SIGINT and SIGTERM ignored: the trainer stops them and the workers."""
     import multiprocessing.forkserver
     import multiprocessing.resource_tracker
 

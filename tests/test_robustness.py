@@ -40,9 +40,10 @@ RESUME_LINE = re.compile(r"^resume with: python ppo\.py --resume (runs/[^/\s]+/l
 
 # ------------------------------------------------------------------------------------------------------------ helpers
 class LiveRun:
-    """`python ppo.py *args` in cwd, in a new session (its pid is its process group id)."""
+    """`python ppo.py *args` (or `launcher` + ppo.py + args) in cwd, in a new session (its pid is its process group
+    id)."""
 
-    def __init__(self, args, cwd: Path):
+    def __init__(self, args, cwd: Path, launcher=(sys.executable, "-u")):
         self.cwd = Path(cwd)
         self.cwd.mkdir(parents=True, exist_ok=True)
         self.out_path, self.err_path = self.cwd / "ppo.stdout", self.cwd / "ppo.stderr"
@@ -50,7 +51,7 @@ class LiveRun:
         env.pop("CUDA_VISIBLE_DEVICES", None)
         self.start = time.time()
         with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
-            self.proc = subprocess.Popen([sys.executable, "-u", str(PPO_PATH), *map(str, args)], cwd=self.cwd, env=env,
+            self.proc = subprocess.Popen([*launcher, str(PPO_PATH), *map(str, args)], cwd=self.cwd, env=env,
                                          stdout=out, stderr=err, start_new_session=True)
         self.seen: dict[int, psutil.Process] = {}  # every descendant seen while the run was alive
         self.main = psutil.Process(self.proc.pid)
