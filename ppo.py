@@ -3,10 +3,11 @@
     python ppo.py --env-id PickCube-v1            # train
     python ppo.py --evaluate --checkpoint runs/<run>/final_ckpt.pt
     python ppo.py --help                          # every flag, documented
+    torchrun --standalone --nproc-per-node 4 ppo.py --env-id PickCube-v1 --num-envs 4096   # data-parallel ranks
 
 CleanRL-style, top to bottom: Args, Agent, rollout, GAE, PPO update, evaluation, train, main -- the algorithm; then
 the plumbing: argument checks, the envs (in this process, or a pool of CPU env worker processes), checkpoints and
-logs, signals.
+logs, torchrun's ranks, signals.
 """
 
 
@@ -310,6 +311,7 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
 
 def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict[str, float], Optional[str]]:
     """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl.
+    Under torchrun the advantages' statistics, approx_kl and the gradients are those of every rank's minibatch.
     Returns the last minibatch's stats and the first quantity that became NaN/inf (loss, gradients, parameters)."""
     b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
     b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
@@ -318,20 +320,24 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
     clipfracs, stats = [], {}
     no = functools.partial(torch.zeros, (), dtype=torch.bool, device=b_obs.device)
     nonfinite = dict(loss=no(), gradients=no())  # flags kept on the device: no sync per minibatch
+    batch_size = len(b_obs)  # this rank's share of the batch under torchrun: each minibatch takes a share from each
+    minibatch_size = batch_size // args.num_minibatches
     for _epoch in range(args.update_epochs):
-        perm = torch.randperm(args.batch_size, device=b_obs.device)
-        for start in range(0, args.batch_size, args.minibatch_size):
-            mb = perm[start:start + args.minibatch_size]
+        perm = torch.randperm(batch_size, device=b_obs.device)
+        for start in range(0, batch_size, minibatch_size):
+            mb = perm[start:start + minibatch_size]
             _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
             mb_adv = b_advantages[mb]
             if args.norm_adv:
-                mb_adv = (mb_adv - mb_adv.mean()) / (mb_adv.std() + 1e-8)
+                mean, std = RANKS.mean_std(mb_adv)
+                mb_adv = (mb_adv - mean) / (std + 1e-8)
             loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy, args)
             clipfracs.append(stats["clipfrac"])
-            if args.target_kl is not None and stats["approx_kl"] > args.target_kl:
+            if args.target_kl is not None and RANKS.mean(stats["approx_kl"]) > args.target_kl:
                 break
             optimizer.zero_grad()
             loss.backward()
+            RANKS.average_gradients(agent.parameters())
             grad_norm = nn.utils.clip_grad_norm_(agent.parameters(), args.max_grad_norm)
             nonfinite["loss"] |= ~torch.isfinite(loss)
             nonfinite["gradients"] |= ~torch.isfinite(grad_norm)
@@ -380,32 +386,40 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             optimizer.param_groups[0]["lr"] = args.learning_rate  # the saved one would override a new --learning-rate
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
-    if args.track:
+    if args.track and RANKS.main:
         try:
             import wandb
         except ImportError:
             fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)
-    print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
-          f"{args.num_envs} envs, device {device}, iterations {completed + 1}..{args.num_iterations} of {args.batch_size} steps")
+    RANKS.print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
+                f"{args.num_envs} envs{RANKS.split}, device {device}, iterations {completed + 1}..{args.num_iterations} "
+                f"of {args.batch_size} steps")
+    if args.resume and ckpt.get("ranks", 1) != RANKS.world:
+        RANKS.print(f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
+                    f"{envs.num_envs} of its {args.num_envs} envs each")
+    RANKS.seed_apart()  # after the weights exist (the same on every rank): each rank's own action noise
 
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
-    buf = Rollout.empty(args.num_steps, args.num_envs, obs_shape, act_shape, device)
-    next_obs = envs.reset(seed=args.seed + global_step).to(device)  # a resumed run starts fresh episodes
-    next_done = torch.zeros(args.num_envs, device=device)
+    buf = Rollout.empty(args.num_steps, envs.num_envs, obs_shape, act_shape, device)
+    # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
+    next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
+    next_done = torch.zeros(envs.num_envs, device=device)
     eval_success, start_time, start_step = float("nan"), time.time(), global_step
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
     # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
     rollout_threads = torch.get_num_threads()
-    update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
+    update_threads = RANKS.cores() if backend == "cpu" else rollout_threads
 
     def checkpoint(name, evaluated=False):
         save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs, evaluated)
         return run_dir / name
 
-    def evaluate_and_checkpoint(name):
+    def evaluate_and_checkpoint(name):  # on the main rank, which alone has eval envs
         nonlocal eval_success
+        if not RANKS.main:
+            return
         agent.eval()
         metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed + global_step)
         logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
@@ -414,14 +428,17 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             checkpoint(name, evaluated=True)
 
     def stop_with_checkpoint(reason: str, code):
-        path = checkpoint("last_ckpt.pt")
-        logger.close()
-        print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
-        print(f"resume with: python {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
+        if RANKS.main:
+            path = checkpoint("last_ckpt.pt")
+            logger.close()
+            print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
+            print(f"resume with: {RANKS.launcher} {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
+        elif code == 1:  # this rank's own failure; a signal is reported by the main rank
+            print(f"error: {RANKS.tag}{reason}", file=sys.stderr)
         sys.exit(code)
 
     # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
-    with Logger(run_dir, purge_step=global_step + 1 if args.resume else None) as logger, StopSignals() as stop:
+    with Logger(run_dir, global_step + 1 if args.resume else None, RANKS.main) as logger, StopSignals() as stop:
         logger.text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
         try:
             for iteration in range(completed + 1, args.num_iterations + 1):
@@ -445,6 +462,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
                 torch.set_num_threads(rollout_threads)
                 update_time = time.time() - update_start
+                episode_stats, signum, diverged = RANKS.agree(episode_stats, stop.signum, diverged)
                 if diverged:
                     fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
                          f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
@@ -459,15 +477,16 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
                                global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
-                print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-                      f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}", flush=True)
-                if stop.signum is not None:
-                    stop_with_checkpoint(f"stopped by {signal.Signals(stop.signum).name}", 128 + stop.signum)
+                RANKS.print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
+                            f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}")
+                if signum is not None:
+                    stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
         except EnvWorkerError as e:
             stop_with_checkpoint(str(e), 1)
+        RANKS.check_same_parameters(agent)
         evaluate_and_checkpoint("final_ckpt.pt")
-    print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once {eval_success:.2f}"
-          + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
+    RANKS.print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once "
+                f"{eval_success:.2f}" + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
 
 
 # ---------------------------------------------------------------------------------------------------------------- main
@@ -483,6 +502,8 @@ def main(argv: Optional[list[str]] = None):
         args = resumed_args(args, given, ckpt, args.resume)
         given = {f.name for f in fields(Args)}  # the run's presets were applied when it started
     args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
+    if args.evaluate and RANKS.world > 1:
+        fail("--evaluate runs in one process: run it without torchrun")
     if args.resume and ckpt["iteration"] >= args.num_iterations:
         fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
              "--total-timesteps to train further")
@@ -510,21 +531,24 @@ def main(argv: Optional[list[str]] = None):
             torch.backends.cudnn.deterministic = args.torch_deterministic
             # NaNs are caught after each update by the divergence check; validating every distribution only costs time
             torch.distributions.Distribution.set_default_validate_args(False)
-            device = torch.device("cuda" if torch.cuda.is_available() and args.cuda else "cpu")
+            device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
             if backend == "cpu":
                 torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
+            RANKS.start(device)
 
             if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
                 train_videos = dict(output_dir=run_dir / "train_videos", save_video=True, save_trajectory=False)
-                envs = make_envs(args, backend, args.num_envs, device, for_eval=False,
+                envs = make_envs(args, backend, args.num_envs // RANKS.world, device, for_eval=False,
                                  record=train_videos if args.save_train_video_freq else None)
-            eval_envs = make_envs(args, backend, args.num_eval_envs, device, for_eval=True,
-                                  record=eval_recording(args, run_dir))
+            if RANKS.main:  # the other ranks of a torchrun job train only
+                eval_envs = make_envs(args, backend, args.num_eval_envs, device, for_eval=True,
+                                      record=eval_recording(args, run_dir))
         if stop.signum is not None:
             print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
                   f"{nothing_lost(run_dir)}", file=sys.stderr)
             sys.exit(128 + stop.signum)
-        warn_short_eval(args, eval_envs)
+        if RANKS.main:
+            warn_short_eval(args, eval_envs)
         if args.evaluate:
             return run_evaluation_only(args, eval_envs, ckpt, device)
         train(args, run_dir, envs, eval_envs, ckpt, device, backend)
@@ -532,13 +556,16 @@ def main(argv: Optional[list[str]] = None):
         print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
         sys.exit(128 + signal.SIGINT)
     except EnvWorkerError as e:
-        fail(str(e))
+        fail(str(e), every_rank=True)
     except WriteError as e:
         fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
+    except RankError as e:  # another rank died or hung: its own error, or torchrun's report, names it
+        fail(str(e), every_rank=True)
     finally:
         for e in (envs, eval_envs):
             if e is not None:
                 e.close()
+        RANKS.stop()
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
@@ -567,9 +594,12 @@ CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_en
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
 
-def fail(message: str):
-    """Stop with a one-line error for a user mistake: no traceback."""
-    sys.exit(f"error: {message}")
+def fail(message: str, every_rank: bool = False):
+    """Stop with a one-line error for a user mistake: no traceback. Under torchrun every rank finds the same mistake and
+    the main rank alone says it, unless the error is this rank's own."""
+    if RANKS.main or every_rank:  # printed now: under torchrun a SIGTERM may end the process while it closes
+        print(f"error: {RANKS.tag if every_rank else ''}{message}", file=sys.stderr, flush=True)
+    sys.exit(1)
 
 
 def cpu_default_num_envs(num_eval_envs: int) -> int:
@@ -587,7 +617,8 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     if args.sim_backend == "gpu" and not cuda_available:
         fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
     backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
-    defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_default_num_envs(args.num_eval_envs))
+    cpu_envs = cpu_default_num_envs(args.num_eval_envs) * RANKS.nodes  # --num-envs counts every rank's envs
+    defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     preset = [f"{k}={v}" for k, v in defaults.items() if getattr(args, k) is None]
     for k, v in defaults.items():
         if getattr(args, k) is None:
@@ -610,9 +641,12 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     if not args.evaluate and args.total_timesteps < args.batch_size:
         fail(f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = {args.batch_size}); "
              f"raise it or lower --num-envs/--num-steps")
-    if args.batch_size % args.num_minibatches:
-        fail(f"batch size {args.batch_size} (num_envs * num_steps) is not divisible by --num-minibatches "
-             f"{args.num_minibatches}; pick a divisor of {args.batch_size}")
+    if args.num_envs % RANKS.world:
+        fail(f"--num-envs {args.num_envs} does not split evenly over the {RANKS.world} ranks of this torchrun job; "
+             f"pick a multiple of {RANKS.world}")
+    if (args.batch_size // RANKS.world) % args.num_minibatches:
+        fail(f"batch size {args.batch_size // RANKS.world} (num_envs * num_steps{RANKS.split}) is not divisible by "
+             f"--num-minibatches {args.num_minibatches}; pick a divisor of {args.batch_size // RANKS.world}")
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = args.total_timesteps // args.batch_size
     if preset:
@@ -723,17 +757,20 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
     try:
         if backend == "gpu" or num_envs == 1:
             env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
-            env = make_maniskill_env(args.env_id, num_envs, "physx_cuda" if backend == "gpu" else "physx_cpu",
-                                     env_kwargs, record)
+            gpu = "physx_cuda" + (f":{RANKS.local_rank}" if RANKS.world > 1 else "")  # under torchrun, this rank's
+            env = make_maniskill_env(args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs, record)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
             return LocalEnvs(envs, find_max_episode_steps_value(env), device)
-        max_workers = args.env_workers or len(os.sched_getaffinity(0))
+        cores = len(os.sched_getaffinity(0)) if for_eval else RANKS.cores()  # the other ranks wait while rank 0 evaluates
+        max_workers = args.env_workers or cores
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
             print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
                   f"process{'es' if workers > 1 else ''}, not {min(num_envs, max_workers)}, as each must hold as many "
                   f"envs; an env count divisible by {max_workers} uses every core")
-        torch_seeds = [int(np.random.SeedSequence([args.seed, for_eval, w]).generate_state(1)[0]) for w in range(workers)]
+        first = RANKS.rank * workers  # worker w of rank r is worker r * workers + w of the job
+        torch_seeds = [int(np.random.SeedSequence([args.seed, for_eval, first + w]).generate_state(1)[0])
+                       for w in range(workers)]
         return EnvWorkerPool(cpu_env_fns(args, num_envs, for_eval, record), torch_seeds, args.env_worker_timeout)
     except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
         if "not in supported modes" in str(e):
@@ -750,6 +787,8 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
         env_kwargs["control_mode"] = args.control_mode
     if not torch.cuda.is_available():
         env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
+    elif RANKS.world > 1:
+        env_kwargs["render_backend"] = f"sapien_cuda:{RANKS.local_rank}"  # SAPIEN's "cuda" is the first GPU
     if record is not None:
         trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
                                                          every=args.save_train_video_freq)
@@ -1104,7 +1143,7 @@ def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, 
     """`iteration` counts the completed iterations; `evaluated`: this state's evaluation is logged already."""
     state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
                  iteration=iteration, evaluated=evaluated, obs_shape=list(envs.single_observation_space.shape),
-                 act_shape=list(envs.single_action_space.shape), rng=rng_state())
+                 act_shape=list(envs.single_action_space.shape), rng=rng_state(), ranks=RANKS.world)
     buffer = io.BytesIO()  # serialised here, written by write_atomically: torch's own file writer hides the OS error
     torch.save(state, buffer)
     write_atomically(path, buffer.getvalue())
@@ -1183,13 +1222,14 @@ class Logger:
     """TensorBoard scalars in the run directory (wandb syncs them with --track). A write that fails becomes a
     WriteError naming the event file; TensorBoard writes in a thread of its own and raises its failure at the next call."""
 
-    def __init__(self, run_dir: Path, purge_step: Optional[int]):
+    def __init__(self, run_dir: Path, purge_step: Optional[int], active: bool = True):
         from torch.utils.tensorboard import SummaryWriter
 
-        self.run_dir = run_dir
+        self.run_dir, self.writer = run_dir, None
         threading.excepthook = quiet_write_errors
-        with self.errors():
-            self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
+        if active:  # under torchrun, on the main rank only
+            with self.errors():
+                self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
 
     @contextlib.contextmanager
     def errors(self):
@@ -1202,15 +1242,18 @@ class Logger:
     def scalars(self, prefix: str, values: dict, step: int):
         with self.errors():
             for k, v in values.items():
-                self.writer.add_scalar(f"{prefix}/{k}", v, step)
+                if self.writer:
+                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
 
     def text(self, tag: str, text: str):
         with self.errors():
-            self.writer.add_text(tag, text)
+            if self.writer:
+                self.writer.add_text(tag, text)
 
     def close(self):
         with self.errors():
-            self.writer.close()
+            if self.writer:
+                self.writer.close()
 
     def __enter__(self):
         return self
@@ -1233,6 +1276,113 @@ def quiet_write_errors(hook_args):
 def format_duration(seconds: float) -> str:
     seconds = int(seconds)
     return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+
+
+# ---------------------------------------------------------------------------------------------- Several ranks: torchrun
+class Ranks:
+    """This process's place in a torchrun job (RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE), or in a job of one
+    process, where every collective below is the value itself: no process group, no cost. Rank 0 is the main rank:
+    it alone logs, prints, evaluates and writes checkpoints."""
+
+    def __init__(self, environ=os.environ):
+        self.rank, self.world = int(environ.get("RANK", 0)), int(environ.get("WORLD_SIZE", 1))
+        self.local_rank, self.local_world = int(environ.get("LOCAL_RANK", 0)), int(environ.get("LOCAL_WORLD_SIZE", 1))
+        self.main, self.nodes = self.rank == 0, self.world // self.local_world
+        self.tag = f"rank {self.rank}: " if self.world > 1 else ""
+        self.split = f", {self.world} ranks" if self.world > 1 else ""
+        self.launcher = "python" if self.world == 1 else (f"torchrun --nproc-per-node {self.local_world}" if self.nodes == 1
+                                                          else f"torchrun --nnodes {self.nodes} --nproc-per-node "
+                                                               f"{self.local_world} <your rendezvous flags>")
+
+    def start(self, device: torch.device):
+        """Joins the job: NCCL between GPUs, gloo between CPUs."""
+        if self.world > 1:
+            if device.type == "cuda":
+                torch.cuda.set_device(device)
+            with self.reaching_the_others():
+                torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+
+    @contextlib.contextmanager
+    def reaching_the_others(self):
+        """A collective that fails (a rank died: gloo and NCCL raise RuntimeError) becomes one RankError."""
+        try:
+            yield
+        except RuntimeError as e:
+            reason = str(e).split("] ", 1)[-1].split(". ")[0]
+            raise RankError(f"lost the other ranks of this torchrun job ({reason})") from None
+
+    def stop(self):
+        if self.world > 1 and torch.distributed.is_initialized():
+            torch.distributed.destroy_process_group()
+
+    def cores(self) -> int:
+        """This rank's share of the node's cores."""
+        return max(1, len(os.sched_getaffinity(0)) // self.local_world)
+
+    def print(self, line: str):
+        if self.main:
+            print(line, flush=True)
+
+    def seed_apart(self):
+        """Gives each rank its own action noise and env resets, deterministically for a seed and world size."""
+        if self.world > 1:
+            torch.manual_seed(int(torch.randint(2**62, ())) + self.rank)
+
+    def mean(self, x: torch.Tensor) -> torch.Tensor:
+        if self.world > 1:
+            x = x.clone()
+            with self.reaching_the_others():
+                torch.distributed.all_reduce(x)
+            x /= self.world
+        return x
+
+    def mean_std(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The mean and (unbiased) standard deviation of every rank's x, all of one size."""
+        if self.world == 1:
+            return x.mean(), x.std()
+        mean, mean_of_squares = self.mean(torch.stack([x.mean(), (x * x).mean()]))
+        n = x.numel() * self.world
+        return mean, ((mean_of_squares - mean * mean) * n / (n - 1)).clamp_min(0).sqrt()
+
+    def average_gradients(self, params):
+        """One all-reduce of all the gradients: those of the mean loss over every rank's minibatch."""
+        if self.world > 1:
+            grads = [p.grad for p in params]
+            torch.nn.utils.vector_to_parameters(self.mean(torch.nn.utils.parameters_to_vector(grads)), grads)
+
+    def agree(self, stats: "EpisodeStats", signum: Optional[int], diverged: Optional[str]):
+        """Once per iteration: every rank's episode statistics, the first stop signal and divergence of any rank."""
+        if self.world == 1:
+            return stats, signum, diverged
+        everyone = [None] * self.world
+        mine = ({k: float(v) for k, v in stats.sums.items()}, int(stats.count), signum, diverged)
+        with self.reaching_the_others():
+            torch.distributed.all_gather_object(everyone, mine)
+        merged = EpisodeStats()
+        for sums, count, _, _ in everyone:
+            for k, v in sums.items():
+                merged.sums[k] += v
+            merged.count += count
+        signals = [s for _, _, s, _ in everyone if s is not None]
+        return merged, (signals[0] if signals else None), next((d for *_, d in everyone if d), None)
+
+    def check_same_parameters(self, agent):
+        """The gradient averaging keeps every rank's parameters identical; a rank whose differ is a bug, not a result."""
+        if self.world > 1:
+            flat = torch.nn.utils.parameters_to_vector(agent.parameters()).detach()
+            main = flat.clone()
+            with self.reaching_the_others():
+                torch.distributed.broadcast(main, 0)
+            if self.mean(torch.tensor([float(torch.equal(main, flat))], device=flat.device)) != 1:
+                raise RuntimeError("the ranks' parameters differ after training")
+            self.print(f"the {self.world} ranks' parameters are identical")
+
+
+class RankError(RuntimeError):
+    """Another rank of the torchrun job died or stopped answering."""
+
+
+RANKS = Ranks()
 
 
 # ------------------------------------------------------------------------------------------------------------- Signals

@@ -46,12 +46,14 @@ GPU_REFUSED = {
 
 
 @pytest.mark.parametrize("case", list(GPU_REFUSED))
-def test_gpu_refuses_reconfiguring_envs_with_partial_resets(case):
+def test_gpu_refuses_reconfiguring_envs_with_partial_resets(case, capsys):
     overrides, message = GPU_REFUSED[case]
     with pytest.raises(SystemExit) as exit_info:
         ppo.resolve_args(ppo.Args(**overrides), cuda_available=True)
-    assert str(exit_info.value.code).startswith(f"error: {message}")
-    assert "--sim-backend cpu" in str(exit_info.value.code)
+    assert exit_info.value.code == 1
+    error = capsys.readouterr().err
+    assert error.startswith(f"error: {message}") and error.count("\n") == 1, error
+    assert "--sim-backend cpu" in error
 
 
 @pytest.mark.parametrize("overrides", [
