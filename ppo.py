@@ -235,7 +235,8 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
     """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
     the seconds spent stepping the envs. `envs`: vector envs in this process with ManiSkillVectorEnv's outputs (the
     trainer's ManiSkill envs, or a CPU env worker's CPUEnvs). The policy does not change during the rollout, so the
-    values and log-probabilities are computed afterwards, for the whole rollout at once: each step runs the actor only."""
+    values and log-probabilities are computed afterwards, for the whole rollout at once: each step runs the actor
+    only."""
     stats, step_time = EpisodeStats(), 0.0
     buf.final_values.zero_()
     for step in range(args.num_steps):
@@ -264,9 +265,11 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
 
 
 # ----------------------------------------------------------------------------------------------------------------- GAE
-def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda, finite_horizon_gae=False):
+def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda,
+                finite_horizon_gae=False):
     """Advantages and returns, (num_steps, num_envs). dones[t] = 1 when obs[t] begins a new episode; final_values[t] is
-    the bootstrap value of an episode that ended at step t (0 otherwise); next_value/next_done describe the step after."""
+    the bootstrap value of an episode that ended at step t (0 otherwise); next_value/next_done describe the step
+    after."""
     num_steps = rewards.shape[0]
     advantages = torch.zeros_like(rewards)
     lastgaelam = torch.zeros_like(next_value)
@@ -292,7 +295,8 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     """The clipped surrogate, the (optionally clipped) value loss and the entropy bonus; returns (loss, stats)."""
     logratio = newlogprob - oldlogprob
     ratio = logratio.exp()
-    pg_loss = torch.max(-advantages * ratio, -advantages * torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)).mean()
+    clipped_ratio = torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
+    pg_loss = torch.max(-advantages * ratio, -advantages * clipped_ratio).mean()
     newvalue = newvalue.view(-1)
     v_loss_unclipped = (newvalue - returns) ** 2
     if args.clip_vloss:
@@ -305,11 +309,12 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     with torch.no_grad():
         stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
                      old_approx_kl=(-logratio).mean(),
-                     approx_kl=((ratio - 1) - logratio).mean(), clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
+                     approx_kl=((ratio - 1) - logratio).mean(),
+                     clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
     return loss, stats
 
 
-def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict[str, float], Optional[str]]:
+def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict, Optional[str]]:
     """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl.
     Under torchrun the advantages' statistics, approx_kl and the gradients are those of every rank's minibatch.
     Returns the last minibatch's stats and the first quantity that became NaN/inf (loss, gradients, parameters)."""
@@ -331,7 +336,8 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
             if args.norm_adv:
                 mean, std = RANKS.mean_std(mb_adv)
                 mb_adv = (mb_adv - mean) / (std + 1e-8)
-            loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy, args)
+            loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy,
+                                   args)
             clipfracs.append(stats["clipfrac"])
             if args.target_kl is not None and RANKS.mean(stats["approx_kl"]) > args.target_kl:
                 break
@@ -394,8 +400,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
         wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
                    name=run_dir.name, save_code=True)
     RANKS.print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
-                f"{args.num_envs} envs{RANKS.split}, device {device}, iterations {completed + 1}..{args.num_iterations} "
-                f"of {args.batch_size} steps")
+                f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
+                f"{completed + 1}..{args.num_iterations} of {args.batch_size} steps")
     if args.resume and ckpt.get("ranks", 1) != RANKS.world:
         RANKS.print(f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
                     f"{envs.num_envs} of its {args.num_envs} envs each")
@@ -439,13 +445,15 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
     # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
     with Logger(run_dir, global_step + 1 if args.resume else None, RANKS.main) as logger, StopSignals() as stop:
-        logger.text("hyperparameters", "|param|value|\n|-|-|\n" + "\n".join(f"|{k}|{v}|" for k, v in vars(args).items()))
+        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        logger.text("hyperparameters", "|param|value|\n|-|-|\n" + table)
         try:
             for iteration in range(completed + 1, args.num_iterations + 1):
                 if (iteration - 1) % args.eval_freq == 0 and not (iteration == completed + 1 and evaluated_already):
                     evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
                 if args.anneal_lr:
-                    optimizer.param_groups[0]["lr"] = (1.0 - (iteration - 1.0) / args.num_iterations) * args.learning_rate
+                    frac = 1.0 - (iteration - 1.0) / args.num_iterations
+                    optimizer.param_groups[0]["lr"] = frac * args.learning_rate
 
                 rollout_start = time.time()
                 agent.eval()
@@ -474,8 +482,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 logger.scalars("train", episode_stats.means(), global_step)
                 logger.scalars("losses", losses, global_step)
                 logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
-                logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
-                               global_step)
+                logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time,
+                                            update_time=update_time), global_step)
                 eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
                 RANKS.print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
                             f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}")
@@ -505,8 +513,8 @@ def main(argv: Optional[list[str]] = None):
     if args.evaluate and RANKS.world > 1:
         fail("--evaluate runs in one process: run it without torchrun")
     if args.resume and ckpt["iteration"] >= args.num_iterations:
-        fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a larger "
-             "--total-timesteps to train further")
+        fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a "
+             "larger --total-timesteps to train further")
     envs = eval_envs = run_dir = None
     try:
         # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
@@ -569,7 +577,8 @@ def main(argv: Optional[list[str]] = None):
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
-    """--evaluate: the checkpoint's policy over the eval envs; metrics to stdout and JSON, trajectories to test_videos."""
+    """--evaluate: the checkpoint's policy over the eval envs; metrics to stdout and JSON, trajectories to
+    test_videos/."""
     agent = Agent(eval_envs).to(device)
     load_agent(agent, ckpt, args.checkpoint, eval_envs)
     agent.eval()
@@ -631,7 +640,8 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         value = getattr(args, name)
         if value is not None and value < 1:  # env_workers may stay None: one per core
             fail(f"--{name.replace('_', '-')} must be at least 1, got {value}")
-    if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step is lr / (1 - beta1)
+    # Adam's first step is lr / (1 - beta1)
+    if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
@@ -639,8 +649,8 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         check_gpu_reconfiguration(args)
     args.batch_size = args.num_envs * args.num_steps
     if not args.evaluate and args.total_timesteps < args.batch_size:
-        fail(f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = {args.batch_size}); "
-             f"raise it or lower --num-envs/--num-steps")
+        fail(f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = "
+             f"{args.batch_size}); raise it or lower --num-envs/--num-steps")
     if args.num_envs % RANKS.world:
         fail(f"--num-envs {args.num_envs} does not split evenly over the {RANKS.world} ranks of this torchrun job; "
              f"pick a multiple of {RANKS.world}")
@@ -709,8 +719,8 @@ def check_vulkan():
     try:
         sapien.render.RenderSystem()
     except RuntimeError as e:
-        fail(f"no Vulkan device that SAPIEN accepts ({e}); install an NVIDIA driver, or on CPU-only machines Mesa >= 23's "
-             "lavapipe (Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`, see README)")
+        fail(f"no Vulkan device that SAPIEN accepts ({e}); install an NVIDIA driver, or on CPU-only machines Mesa >= "
+             "23's lavapipe (Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`, see README)")
 
 
 def check_writable(run_dir: Path):
@@ -742,8 +752,9 @@ def run_directory(args: Args) -> Path:
 def warn_short_eval(args: Args, eval_envs):
     horizon = eval_envs.max_episode_steps
     if horizon is not None and args.num_eval_steps < horizon:
-        print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps ({horizon}): "
-              f"with partial resets off no eval episode can finish, so eval metrics stay empty. Use --num-eval-steps {horizon}.")
+        print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps "
+              f"({horizon}): with partial resets off no eval episode can finish, so eval metrics stay empty. Use "
+              f"--num-eval-steps {horizon}.")
 
 
 # -------------------------------------------------------------------------------------------------------- Environments
@@ -758,10 +769,12 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         if backend == "gpu" or num_envs == 1:
             env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
             gpu = "physx_cuda" + (f":{RANKS.local_rank}" if RANKS.world > 1 else "")  # under torchrun, this rank's
-            env = make_maniskill_env(args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs, record)
+            env = make_maniskill_env(args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs,
+                                     record)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
             return LocalEnvs(envs, find_max_episode_steps_value(env), device)
-        cores = len(os.sched_getaffinity(0)) if for_eval else RANKS.cores()  # the other ranks wait while rank 0 evaluates
+        # the other ranks of a torchrun job wait while rank 0 evaluates
+        cores = len(os.sched_getaffinity(0)) if for_eval else RANKS.cores()
         max_workers = args.env_workers or cores
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
@@ -895,7 +908,8 @@ class CPUEnvs:
         if ended is not None and ended.any():  # SyncVectorEnv reset them in this step: obs holds their new episodes'
             final_obs = obs.copy()
             final_obs[ended] = np.stack(info["final_obs"][ended])
-            episode = {k: torch.from_numpy(v) for k, v in info["final_info"]["episode"].items() if not k.startswith("_")}
+            metrics = info["final_info"]["episode"]
+            episode = {k: torch.from_numpy(v) for k, v in metrics.items() if not k.startswith("_")}
             ends = dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode),
                         _final_info=torch.from_numpy(ended))
         return (torch.from_numpy(obs), torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(terminated),
@@ -1152,7 +1166,8 @@ def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, 
 def load_checkpoint(path: str) -> dict:
     """A ppo.py checkpoint, or upstream ManiSkill's bare agent state_dict; one-line errors for a missing or bad file."""
     if not os.path.isfile(path):
-        fail(f"checkpoint {path} does not exist; pass the path of a .pt file written by ppo.py, e.g. runs/<run>/final_ckpt.pt")
+        fail(f"checkpoint {path} does not exist; pass the path of a .pt file written by ppo.py, e.g. "
+             "runs/<run>/final_ckpt.pt")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
@@ -1160,7 +1175,8 @@ def load_checkpoint(path: str) -> dict:
         pickled = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
         if pickled:
             fail(f"checkpoint {path} holds a pickled Python object ({pickled.group(1)}), not only tensors; ppo.py "
-                 "loads weights only, as unpickling such a file can run any code: use a checkpoint of ppo.py or a state_dict")
+                 "loads weights only, as unpickling such a file can run any code: use a checkpoint of ppo.py or a "
+                 "state_dict")
         detail = str(e).split("WeightsUnpickler error:")[-1].strip().splitlines() or ["no detail"]
         fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {detail[0]}); it is truncated, corrupted or not a "
              "ppo.py checkpoint")
@@ -1179,7 +1195,8 @@ def load_agent(agent, ckpt: dict, path: str, envs):
         agent.load_state_dict(ckpt["agent"])
     except (RuntimeError, KeyError) as e:
         detail = "; ".join(line.strip() for line in str(e).splitlines()[1:3]) or str(e)
-        fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode it was trained with")
+        fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode it was trained "
+             "with")
 
 
 def latest_checkpoint(run_dir: Path) -> Optional[Path]:
@@ -1220,7 +1237,8 @@ def merge_env_trajectories(out: Path):
 
 class Logger:
     """TensorBoard scalars in the run directory (wandb syncs them with --track). A write that fails becomes a
-    WriteError naming the event file; TensorBoard writes in a thread of its own and raises its failure at the next call."""
+    WriteError naming the event file; TensorBoard writes in a thread of its own and raises its failure at the next
+    call."""
 
     def __init__(self, run_dir: Path, purge_step: Optional[int], active: bool = True):
         from torch.utils.tensorboard import SummaryWriter
@@ -1275,7 +1293,9 @@ def quiet_write_errors(hook_args):
 
 def format_duration(seconds: float) -> str:
     seconds = int(seconds)
-    return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m" if seconds >= 3600 else f"{seconds // 60}m{seconds % 60:02d}s"
+    if seconds >= 3600:
+        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
+    return f"{seconds // 60}m{seconds % 60:02d}s"
 
 
 # ---------------------------------------------------------------------------------------------- Several ranks: torchrun
@@ -1290,9 +1310,9 @@ class Ranks:
         self.main, self.nodes = self.rank == 0, self.world // self.local_world
         self.tag = f"rank {self.rank}: " if self.world > 1 else ""
         self.split = f", {self.world} ranks" if self.world > 1 else ""
-        self.launcher = "python" if self.world == 1 else (f"torchrun --nproc-per-node {self.local_world}" if self.nodes == 1
-                                                          else f"torchrun --nnodes {self.nodes} --nproc-per-node "
-                                                               f"{self.local_world} <your rendezvous flags>")
+        self.launcher = f"torchrun --nproc-per-node {self.local_world}" if self.world > 1 else "python"
+        if self.nodes > 1:
+            self.launcher = f"torchrun --nnodes {self.nodes} --nproc-per-node {self.local_world} <rendezvous flags>"
 
     def start(self, device: torch.device):
         """Joins the job: NCCL between GPUs, gloo between CPUs."""
@@ -1367,7 +1387,7 @@ class Ranks:
         return merged, (signals[0] if signals else None), next((d for *_, d in everyone if d), None)
 
     def check_same_parameters(self, agent):
-        """The gradient averaging keeps every rank's parameters identical; a rank whose differ is a bug, not a result."""
+        """The gradient averaging keeps every rank's parameters identical: a rank whose parameters differ is a bug."""
         if self.world > 1:
             flat = torch.nn.utils.parameters_to_vector(agent.parameters()).detach()
             main = flat.clone()
