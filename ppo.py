@@ -586,8 +586,9 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     print(json.dumps(metrics, indent=2))
     if args.save_trajectory:
         eval_envs.close()  # RecordEpisode writes the trajectories as it closes
-        merge_env_trajectories(eval_output_dir(args))
-        print(f"wrote the evaluation trajectories to {eval_output_dir(args) / 'trajectory.h5'}")
+        test_videos = eval_output_dir(args)
+        merge_env_trajectories(test_videos)
+        print(f"wrote the evaluation trajectories to {test_videos / 'trajectory.h5'}")
     out = Path(args.checkpoint).with_suffix(".eval.json")
     report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
     write_atomically(out, report.encode())
@@ -741,9 +742,9 @@ def run_directory(args: Args) -> Path:
     if args.resume:
         return Path(args.resume).parent
     run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{int(time.time())}")
-    if latest_checkpoint(run_dir):
-        fail(f"{run_dir} already holds a run; continue it with --resume {latest_checkpoint(run_dir)}, or pick another "
-             "--exp-name")
+    earlier = latest_checkpoint(run_dir)
+    if earlier:
+        fail(f"{run_dir} already holds a run; continue it with --resume {earlier}, or pick another --exp-name")
     if any(run_dir.glob("events.out.tfevents.*")):
         fail(f"{run_dir} already holds a run's TensorBoard logs (no checkpoint); pick another --exp-name")
     return run_dir
