@@ -24,11 +24,17 @@
 # and --evaluate, in a python3.12 venv holding only the GPU machine's packages and the kit):
 #   mplib (motion planning demos), nvidia-ml-py (torch imports pynvml only inside try), pyperclip (SAPIEN's viewer,
 #   imported when used), importlib_resources (Python < 3.9 only), tabulate, hf-xet (huggingface_hub's Xet downloads,
-#   imported when used), truststore (httpx2's TLS, imported when used), psutil (imageio's ffmpeg extra; not imported).
-# Stubbed (gpu_kit_stubs, from gpu_kit_wheels.py): modules that ManiSkill imports at module level but that these
-# tasks never use; importing works, using anything raises NotInGPUKit (an ImportError) naming the package:
+#   imported when used), psutil (imageio's ffmpeg extra; nothing imports it). An import of any of them would fail there.
+# Stubbed (gpu_kit_stubs, from gpu_kit_wheels.py): modules that ManiSkill imports at module level (`import
+# mani_skill.envs` registers every task) but that these tasks never use. Importing works; using anything raises
+# NotInGPUKit (an ImportError) naming the package, so a guarded import (trimesh's `try: from scipy.spatial import
+# cKDTree`) sees the module as absent. No stub was used in the runs above (each use logged, even if swallowed):
 #   cv2 (opencv-python, 76 MB: the digital-twin tasks), matplotlib (place_sphere.py, notebook helpers,
-#   pytorch_kinematics' IK plots), IPython (notebook helpers), scipy (34 MB: Rotation, for OpenCabinetDrawer).
+#   pytorch_kinematics' IK plots), IPython (notebook helpers), scipy (34 MB: Rotation for OpenCabinetDrawer, and
+#   scipy.linalg for arm_pytorch_utilities' sqrtm).
+# The GPU machine must have libX11.so.6 (libsvulkan2.so links it; manylinux counts it a system library) and the
+# NVIDIA driver's Vulkan ICD: gpu_check.sh's Vulkan probe says which is missing. Without a git executable GitPython
+# cannot be imported (ManiSkill imports it to write trajectories): gpu_check.sh sets GIT_PYTHON_REFRESH=quiet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3.12}
