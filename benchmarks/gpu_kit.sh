@@ -28,7 +28,8 @@
 # Stubbed (gpu_kit_stubs, from gpu_kit_wheels.py): modules that ManiSkill imports at module level (`import
 # mani_skill.envs` registers every task) but that these tasks never use. Importing works; using anything raises
 # NotInGPUKit (an ImportError) naming the package, so a guarded import (trimesh's `try: from scipy.spatial import
-# cKDTree`) sees the module as absent. No stub was used in the runs above (each use logged, even if swallowed):
+# cKDTree`) sees the module as absent. In ppo.py runs of PickCube-v1 and StackCube-v1 with every access to a stub
+# logged (training, evaluation, video), the only ones were trimesh's 10 guarded imports of scipy at its import:
 #   cv2 (opencv-python, 76 MB: the digital-twin tasks), matplotlib (place_sphere.py, notebook helpers,
 #   pytorch_kinematics' IK plots), IPython (notebook helpers), scipy (34 MB: Rotation for OpenCabinetDrawer, and
 #   scipy.linalg for arm_pytorch_utilities' sqrtm).
@@ -69,7 +70,9 @@ SAPIEN_DROP=("sapien/include/*" "sapien/oidn_library/*" "sapien/sensor/assets/*"
 die() { echo "error: $*" >&2; exit 1; }
 "$PYTHON" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null \
   || die "'$PYTHON' is not a working Python 3.12; install python3.12 or set PYTHON=/path/to/python3.12"
-for tool in gcc nm; do command -v $tool >/dev/null || die "$tool not found (it builds the denoiser stub): apt-get install gcc binutils"; done
+for tool in gcc nm; do
+  command -v $tool >/dev/null || die "$tool not found (it builds the denoiser stub): apt-get install gcc binutils"
+done
 
 wheel_in_cache() {  # the cached wheel of NAME==VERSION, if any (wheel names spell the project name with underscores)
   local name=${1%%==*} version=${1##*==}
@@ -110,7 +113,8 @@ EOF
   for f in "${oidn[@]}"; do echo "void *$f(void) { missing(\"$f\"); return 0; }"; done
 } > "$build/oidn_stub.c"
 echo 'int oidn_core_stub;' > "$build/oidn_core_stub.c"
-gcc -shared -fPIC -O2 -s -Wl,-soname,libOpenImageDenoise.so.2 -o "$build/libOpenImageDenoise.so.2.0.1" "$build/oidn_stub.c"
+gcc -shared -fPIC -O2 -s -Wl,-soname,libOpenImageDenoise.so.2 -o "$build/libOpenImageDenoise.so.2.0.1" \
+  "$build/oidn_stub.c"
 gcc -shared -fPIC -O2 -s -Wl,-soname,libOpenImageDenoise_core.so.2.0.1 -o "$build/libOpenImageDenoise_core.so.2.0.1" \
   "$build/oidn_core_stub.c"
 

@@ -100,14 +100,15 @@ STUBS = {
     "matplotlib.cm": ("matplotlib", []),  # pytorch_kinematics/ik.py: `from matplotlib import pyplot as plt, cm as cm`
     "matplotlib.animation": ("matplotlib", []),  # jupyter_utils.py: `from matplotlib import animation`
     "IPython": ("ipython", []),
-    "IPython.display": ("ipython", ["HTML", "display"]),  # jupyter_utils.py: `from IPython.display import HTML, display`
+    "IPython.display": ("ipython", ["HTML", "display"]),  # jupyter_utils.py: `from IPython.display import HTML, ...`
     "scipy": ("scipy", []),
-    "scipy.linalg": ("scipy", []),  # arm_pytorch_utilities/linalg.py (sqrtm, for pytorch_kinematics): `import scipy.linalg`
+    "scipy.linalg": ("scipy", []),  # arm_pytorch_utilities/linalg.py (a sqrtm; pytorch_kinematics imports it)
     "scipy.spatial": ("scipy", []),
     "scipy.spatial.transform": ("scipy", ["Rotation"]),  # geometry.py (OpenCabinetDrawer's transform_points)
 }
-STUB_SOURCE = '''"""Stub of {module} in ppo.py's GPU kit (benchmarks/gpu_kit.sh): {package} is left out of the kit. ManiSkill imports it
-at module level, but the state-based PickCube-v1, PushCube-v1 and StackCube-v1 never use it. Using it raises."""
+STUB_SOURCE = '''"""Stub of {module} in ppo.py's GPU kit (benchmarks/gpu_kit.sh), which leaves {package} out. ManiSkill
+imports it at module level, but the state-based PickCube-v1, PushCube-v1 and StackCube-v1 never use it. Using it
+raises."""
 
 
 class NotInGPUKit(ImportError):
@@ -115,8 +116,8 @@ class NotInGPUKit(ImportError):
 
 
 def _fail(what):
-    raise NotInGPUKit(f"{{what}}: {package} is not installed (ppo.py's GPU kit carries a stub of {module} that fails when "
-                      "used); pip install {package}")
+    raise NotInGPUKit(f"{{what}}: {package} is not installed (ppo.py's GPU kit carries a stub of {module} that "
+                      "fails when used); pip install {package}")
 
 
 class _Missing:
