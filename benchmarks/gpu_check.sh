@@ -6,6 +6,9 @@
 #       after TRAIN_S seconds (ppo.py finishes the iteration, saves last_ckpt.pt and exits 130)
 #   (c) evaluate: --evaluate --checkpoint of that last_ckpt.pt
 #   (d) resume: --resume of it for RESUME_S seconds, stopped by SIGINT again; checks it went on from the saved step
+# Before them it stops with the reason when SAPIEN finds no Vulkan device, or, for GPU simulation, when SAPIEN's PhysX
+# GPU library is missing: SAPIEN downloads it on first use, which an offline machine cannot; PHYSX_GPU_ZIP=linux-so.zip
+# brings it (see the PhysX GPU section).
 # and writes a summary (GPU and driver, Vulkan device, SPS, steps and minutes to eval success_once >= 0.9, each step's
 # exit code) to stdout and to gpu_check_summary.txt in $OUT/gpu_check if OUT is set, else in runs/gpu_check_<time>.
 #   bash benchmarks/gpu_check.sh                      # on the GPU machine (PY=python3 by default)
@@ -107,6 +110,33 @@ if ! probe=$(vulkan_probe); then
 fi
 say "Vulkan (SAPIEN):"
 echo "$probe" | sed 's/^/  /' | tee -a "$summary"
+
+# ------------------------------------------------------------------------------------------------------- PhysX GPU
+# GPU simulation needs SAPIEN's PhysX GPU library, which SAPIEN downloads on first use (sapien/physx/__init__.py) into
+# ~/.sapien/physx/<its PhysX version>/: an offline machine must be given it (PHYSX_GPU_ZIP, that release's linux-so.zip)
+cuda=$("$PY" -c 'import torch; print(int(torch.cuda.is_available()))')
+cpu_why=""
+[[ " $STANDIN " != *" --sim-backend cpu "* && " $STANDIN " != *" --sim-backend=cpu "* ]] || cpu_why=GPU_CHECK_STANDIN
+[ "$cuda" = 1 ] || cpu_why="torch sees no CUDA"
+if [ -n "$cpu_why" ]; then
+  say "PhysX GPU: not needed ($cpu_why: CPU simulation)"
+else
+  physx_dir=$("$PY" -c 'import pathlib, sapien.physx as p; print(pathlib.Path.home() / ".sapien/physx" / p.version())')
+  physx_lib=$physx_dir/libPhysXGpu_64.so
+  if [ ! -f "$physx_lib" ] && [ -n "${PHYSX_GPU_ZIP:-}" ]; then
+    mkdir -p "$physx_dir" && "$PY" -m zipfile -e "$PHYSX_GPU_ZIP" "$physx_dir" \
+      || die "cannot unzip PHYSX_GPU_ZIP=$PHYSX_GPU_ZIP into $physx_dir"
+  fi
+  if [ ! -f "$physx_lib" ]; then
+    say "PhysX GPU: no $physx_lib; stopping before any run. SAPIEN downloads it from GitHub on the first GPU" \
+      "simulation, which this offline machine cannot: bring the linux-so.zip of release ${physx_dir##*/} of SAPIEN's" \
+      "physx-precompiled builds (its URL is in sapien/physx/__init__.py) and rerun with PHYSX_GPU_ZIP=/path/to/it"
+    exit 1
+  fi
+  enabled=$("$PY" -c 'import sapien.physx as p; p.enable_gpu(); print(p.is_gpu_enabled())' 2>&1 | tail -n 1) || true
+  [ "$enabled" = True ] || { say "PhysX GPU: $physx_lib does not load: $enabled"; exit 1; }
+  say "PhysX GPU: $physx_lib (enable_gpu: ok)"
+fi
 
 # ------------------------------------------------------------------------------------------------------------ runs
 declare -A code=()
