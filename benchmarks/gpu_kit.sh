@@ -33,8 +33,10 @@
 #   cv2 (opencv-python, 76 MB: the digital-twin tasks), matplotlib (place_sphere.py, notebook helpers,
 #   pytorch_kinematics' IK plots), IPython (notebook helpers), scipy (34 MB: Rotation for OpenCabinetDrawer, and
 #   scipy.linalg for arm_pytorch_utilities' sqrtm).
-# The GPU machine must have libX11.so.6 (libsvulkan2.so links it; manylinux counts it a system library) and the
-# NVIDIA driver's Vulkan ICD: gpu_check.sh's Vulkan probe says which is missing. Without a git executable GitPython
+# Not in the kit: SAPIEN's PhysX GPU library (libPhysXGpu_64.so), which GPU simulation needs and SAPIEN downloads
+# from GitHub on first use; it is not on PyPI (gpu_check.sh takes it as PHYSX_GPU_ZIP). The GPU machine must also have
+# libX11.so.6 (libsvulkan2.so links it; manylinux counts it a system library) and the NVIDIA driver's Vulkan ICD:
+# gpu_check.sh's probes say what is missing. Without a git executable GitPython
 # cannot be imported (ManiSkill imports it to write trajectories): gpu_check.sh sets GIT_PYTHON_REFRESH=quiet.
 set -euo pipefail
 cd "$(dirname "$0")/.."
