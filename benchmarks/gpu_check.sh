@@ -133,6 +133,15 @@ else
       "physx-precompiled builds (its URL is in sapien/physx/__init__.py) and rerun with PHYSX_GPU_ZIP=/path/to/it"
     exit 1
   fi
+  # enable_gpu() loads the driver as "libcuda.so", a name that containers often lack (only libcuda.so.1)
+  if ! ldconfig -p 2>/dev/null | awk '$1 == "libcuda.so" {found = 1} END {exit !found}'; then
+    cuda1=$(ldconfig -p 2>/dev/null | awk '$1 == "libcuda.so.1" {print $NF; exit}' || true)
+    if [ -n "$cuda1" ]; then
+      mkdir -p "$site/lib" && ln -sf "$cuda1" "$site/lib/libcuda.so"
+      export LD_LIBRARY_PATH="$site/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+      say "PhysX GPU: no libcuda.so, only $cuda1: linked it as $site/lib/libcuda.so (LD_LIBRARY_PATH)"
+    fi
+  fi
   enabled=$("$PY" -c 'import sapien.physx as p; p.enable_gpu(); print(p.is_gpu_enabled())' 2>&1 | tail -n 1) || true
   [ "$enabled" = True ] || { say "PhysX GPU: $physx_lib does not load: $enabled"; exit 1; }
   say "PhysX GPU: $physx_lib (enable_gpu: ok)"
