@@ -57,7 +57,8 @@ if command -v nvidia-smi >/dev/null; then
 else
   say "GPU: no nvidia-smi"
 fi
-say "torch: $("$PY" -c 'import torch as t; print(t.__version__, "CUDA", t.version.cuda, t.cuda.is_available())')"
+torch_line='import torch as t; print(f"{t.__version__} (CUDA {t.version.cuda}), available: {t.cuda.is_available()}")'
+say "torch: $("$PY" -c "$torch_line")"
 
 echo "[check] installing the kit into $site"
 "$PY" -m pip install -q --no-index --no-deps --target "$site" "$KIT"/*.whl > "$report/kit_install.log" 2>&1 \
