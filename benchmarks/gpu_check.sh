@@ -6,11 +6,11 @@
 #       after TRAIN_S seconds (ppo.py finishes the iteration, saves last_ckpt.pt and exits 130)
 #   (c) evaluate: --evaluate --checkpoint of that last_ckpt.pt
 #   (d) resume: --resume of it for RESUME_S seconds, stopped by SIGINT again; checks it went on from the saved step
-# Before them it stops with the reason when SAPIEN finds no Vulkan device, or, for GPU simulation, when SAPIEN's PhysX
-# GPU library is missing: SAPIEN downloads it on first use, which an offline machine cannot; PHYSX_GPU_ZIP=linux-so.zip
-# brings it (see the PhysX GPU section).
 # and writes a summary (GPU and driver, Vulkan device, SPS, steps and minutes to eval success_once >= 0.9, each step's
 # exit code) to stdout and to gpu_check_summary.txt in $OUT/gpu_check if OUT is set, else in runs/gpu_check_<time>.
+# Before the runs it stops with the reason when SAPIEN finds no Vulkan device, or, for GPU simulation, when SAPIEN's
+# PhysX GPU library is missing: SAPIEN downloads it on first use, which an offline machine cannot;
+# PHYSX_GPU_ZIP=linux-so.zip brings it (see the PhysX GPU section).
 #   bash benchmarks/gpu_check.sh                      # on the GPU machine (PY=python3 by default)
 #   GPU_CHECK_STANDIN="--sim-backend cpu --num-envs 8 --num-eval-envs 2 --eval-freq 5" SMOKE_S=45 TRAIN_S=90 \
 #     RESUME_S=45 STOP_GRACE_S=45 PY=/tmp/kit-venv/bin/python bash benchmarks/gpu_check.sh   # on CPU simulation
