@@ -25,11 +25,9 @@ import signal
 import sys
 import threading
 import time
-import warnings
 from collections import defaultdict
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Literal, Optional
 import gymnasium as gym
 import numpy as np
@@ -232,11 +230,8 @@ class EpisodeStats:
 
 
 def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
-    """Steps all envs num_steps times with the current policy; returns the state to continue from, episode stats and
-    the seconds spent stepping the envs. `envs`: vector envs in this process with ManiSkillVectorEnv's outputs (the
-    trainer's ManiSkill envs, or a CPU env worker's CPUEnvs). The policy does not change during the rollout, so the
-    values and log-probabilities are computed afterwards, for the whole rollout at once: each step runs the actor
-    only."""
+    """Steps the envs (in this process, with ManiSkillVectorEnv's outputs) num_steps times; returns the state to go on
+    from, the episode stats and the seconds spent stepping. Values and log-probabilities come after, in one batch."""
     stats, step_time = EpisodeStats(), 0.0
     buf.final_values.zero_()
     for step in range(args.num_steps):
@@ -315,9 +310,8 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
 
 
 def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict, Optional[str]]:
-    """update_epochs passes of shuffled minibatches; stops early (before the step) once approx_kl passes target_kl.
-    Under torchrun the advantages' statistics, approx_kl and the gradients are those of every rank's minibatch.
-    Returns the last minibatch's stats and the first quantity that became NaN/inf (loss, gradients, parameters)."""
+    """update_epochs passes of shuffled minibatches, stopping before the step once approx_kl passes target_kl (under
+    torchrun, over every rank's minibatch); returns the last stats and what became NaN/inf first, if anything."""
     b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
     b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
     b_logprobs, b_values = buf.logprobs.reshape(-1), buf.values.reshape(-1)
@@ -363,8 +357,8 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
 
 # ---------------------------------------------------------------------------------------------------------- Evaluation
 def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[str, float]:
-    """Runs the deterministic policy (the Gaussian's mean) for num_eval_steps from a reset seeded with `seed`, so that
-    an evaluation reproduces; means over the episodes that finished."""
+    """The deterministic policy (the Gaussian's mean) for num_eval_steps from a seeded reset; means over the episodes
+    that finished."""
     bounds = action_bounds(eval_envs, device)
     obs, _ = eval_envs.reset(seed=seed)
     stats = EpisodeStats()
@@ -503,6 +497,8 @@ def main(argv: Optional[list[str]] = None):
 
     argv = sys.argv[1:] if argv is None else argv
     args = tyro.cli(Args, args=argv)
+    # ManiSkill's trajectory writer imports GitPython, which refuses to import on a machine without a git executable
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     given = flags_given(argv)
     ckpt = None
     if args.resume:
