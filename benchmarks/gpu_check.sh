@@ -64,7 +64,6 @@ echo "[check] installing the kit into $site"
 "$PY" -m pip install -q --no-index --no-deps --target "$site" "$KIT"/*.whl > "$report/kit_install.log" 2>&1 \
   || die "pip could not install $KIT into $site (see $report/kit_install.log)"
 export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
-export GIT_PYTHON_REFRESH=quiet   # ManiSkill's trajectory files record git info; GitPython fails to import without git
 say "kit: $(ls "$KIT"/*.whl | wc -l) wheels, $(du -sh "$KIT" | cut -f1), installed by pip --no-index --no-deps --target"
 
 # --------------------------------------------------------------------------------------------------------- Vulkan

@@ -36,8 +36,8 @@
 # Not in the kit: SAPIEN's PhysX GPU library (libPhysXGpu_64.so), which GPU simulation needs and SAPIEN downloads
 # from GitHub on first use; it is not on PyPI (gpu_check.sh takes it as PHYSX_GPU_ZIP). The GPU machine must also have
 # libX11.so.6 (libsvulkan2.so links it; manylinux counts it a system library) and the NVIDIA driver's Vulkan ICD:
-# gpu_check.sh's probes say what is missing. Without a git executable GitPython
-# cannot be imported (ManiSkill imports it to write trajectories): gpu_check.sh sets GIT_PYTHON_REFRESH=quiet.
+# gpu_check.sh's probes say what is missing. Without a git executable GitPython refuses to import (ManiSkill imports
+# it to write trajectories) unless GIT_PYTHON_REFRESH=quiet, which ppo.py sets itself.
 set -euo pipefail
 cd "$(dirname "$0")/.."
 PYTHON=${PYTHON:-python3.12}
