@@ -101,8 +101,8 @@ class Args:
     """the robot's control mode; None: the task's default"""
     anneal_lr: bool = False
     """anneal the learning rate linearly to 0 over the run"""
-    gamma: Optional[float] = None
-    """the discount factor (default: 0.8 on GPU, 0.9 on CPU)"""
+    gamma: float = 0.8
+    """the discount factor"""
     gae_lambda: float = 0.9
     """the lambda of generalised advantage estimation"""
     num_minibatches: Optional[int] = None
@@ -595,8 +595,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # ------------------------------------------------------------------------------------------------ Arguments and checks
 # Upstream's defaults on GPU. CPU simulation affords a few envs only, and their small batches made PPO unstable; a
 # 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (docs/design.md, "The CPU preset").
-GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, gamma=0.8)
-CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, gamma=0.9)  # num_envs: cpu_default_num_envs()
+GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4)
+CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_envs: cpu_default_num_envs()
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
 

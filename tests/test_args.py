@@ -8,7 +8,7 @@ import ppo
 def test_gpu_keeps_upstream_defaults():
     args, backend = ppo.resolve_args(ppo.Args(), cuda_available=True)
     assert backend == "gpu"
-    assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs, args.gamma) == (512, 50, 32, 4, 0.8)
+    assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (512, 50, 32, 4)
     assert args.capture_video is True
     assert args.batch_size == 512 * 50 and args.minibatch_size == 512 * 50 // 32
 
@@ -17,7 +17,7 @@ def test_cpu_preset_applies_where_no_flag_was_given():
     args, backend = ppo.resolve_args(ppo.Args(), cuda_available=False)
     assert backend == "cpu"
     assert args.num_envs == ppo.cpu_default_num_envs(args.num_eval_envs)
-    assert (args.num_steps, args.num_minibatches, args.update_epochs, args.gamma) == (100, 4, 8, 0.9)
+    assert (args.num_steps, args.num_minibatches, args.update_epochs) == (100, 4, 8)
     assert args.capture_video is False, "lavapipe video is off by default on CPU"
 
 
