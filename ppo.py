@@ -84,7 +84,7 @@ class Args:
     num_eval_envs: int = 8
     """parallel evaluation envs"""
     env_workers: Optional[int] = None
-    """CPU simulation: at most this many worker processes per set of envs, each stepping an equal share (default: cores)"""
+    """CPU simulation: at most this many worker processes per set of envs, each with an equal share (default: cores)"""
     partial_reset: bool = True
     """reset each training env when its episode ends (terminates or truncates); otherwise only at truncation"""
     eval_partial_reset: bool = False
