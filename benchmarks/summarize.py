@@ -26,9 +26,12 @@ def summarize(run_dir: Path, threshold: float, until_minutes: float = math.inf) 
     `until_minutes` of the run's first logged step."""
     scalars = load_scalars(run_dir)
     start = min(e.wall_time for series in scalars.values() for e in series) if scalars else math.nan
-    evals = [e for e in scalars.get("eval/success_once", []) if (e.wall_time - start) / 60 <= until_minutes]
+
+    def within_time(tag: str) -> list:
+        return [e for e in scalars.get(tag, []) if (e.wall_time - start) / 60 <= until_minutes]
+
+    evals, sps = within_time("eval/success_once"), within_time("charts/SPS")
     at_end = {e.step: e.value for e in scalars.get("eval/success_at_end", [])}
-    sps = [e for e in scalars.get("charts/SPS", []) if (e.wall_time - start) / 60 <= until_minutes]
     hit = next((i for i, e in enumerate(evals) if e.value >= threshold), None)
     after = evals[hit + 1:] if hit is not None else []
     return dict(
