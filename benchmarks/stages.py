@@ -9,7 +9,6 @@ import argparse
 import sys
 from pathlib import Path
 
-import gymnasium as gym
 import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -17,11 +16,9 @@ import ppo  # noqa: E402
 
 
 def make_env(env_id: str, control_mode=None):
-    """One CPU ManiSkill env (batched tensors of one), as ppo.py's CPU workers make them."""
-    import mani_skill.envs  # noqa: F401  (registers the tasks)
-
+    """One CPU ManiSkill env (batched tensors of one), made as ppo.py makes its envs."""
     kwargs = dict(control_mode=control_mode) if control_mode else {}
-    return gym.make(env_id, num_envs=1, obs_mode="state", sim_backend="cpu", render_backend="sapien_cpu", **kwargs)
+    return ppo.make_maniskill_env(env_id, 1, "cpu", dict(obs_mode="state", render_backend="sapien_cpu", **kwargs))
 
 
 def stage_counts(agent, env, episodes: int, seed: int) -> dict[str, list[int]]:
