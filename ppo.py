@@ -117,6 +117,10 @@ class Args:
     """clip the value loss as in the PPO paper's implementation"""
     ent_coef: float = 0.0
     """coefficient of the entropy bonus"""
+    bounds_loss_coef: float = 0.0
+    """coefficient of a penalty on the policy's mean outside the action bounds (its squared excess, summed over the
+    action's dimensions): past a bound every sampled action clips to the same one, so nothing else pulls the mean
+    back"""
     vf_coef: float = 0.5
     """coefficient of the value loss"""
     max_grad_norm: float = 0.5
@@ -176,15 +180,17 @@ class Agent(nn.Module):
     def get_value(self, x) -> torch.Tensor:
         return self.critic(x)
 
-    def get_action(self, x, deterministic=False) -> torch.Tensor:
+    def distribution(self, x) -> Normal:
         action_mean = self.actor_mean(x)
+        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
+
+    def get_action(self, x, deterministic=False) -> torch.Tensor:
         if deterministic:
-            return action_mean
-        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean))).sample()
+            return self.actor_mean(x)
+        return self.distribution(x).sample()
 
     def get_action_and_value(self, x, action=None):
-        action_mean = self.actor_mean(x)
-        probs = Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
+        probs = self.distribution(x)
         if action is None:
             action = probs.sample()
         return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
@@ -286,8 +292,9 @@ def compute_gae(rewards, values, dones, final_values, next_value, next_done, gam
 
 
 # ---------------------------------------------------------------------------------------------------------- PPO update
-def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, args: Args):
-    """The clipped surrogate, the (optionally clipped) value loss and the entropy bonus; returns (loss, stats)."""
+def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, mean_excess, args: Args):
+    """The clipped surrogate, the (optionally clipped) value loss, the entropy bonus and the penalty on the policy
+    mean's excess over the action bounds; returns (loss, stats)."""
     logratio = newlogprob - oldlogprob
     ratio = logratio.exp()
     clipped_ratio = torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
@@ -300,16 +307,18 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     else:
         v_loss = 0.5 * v_loss_unclipped.mean()
     entropy_loss = entropy.mean()
-    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+    bounds_loss = (mean_excess ** 2).sum(1).mean()
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss + args.bounds_loss_coef * bounds_loss
     with torch.no_grad():
         stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
+                     bounds_loss=bounds_loss.detach(),
                      old_approx_kl=(-logratio).mean(),
                      approx_kl=((ratio - 1) - logratio).mean(),
                      clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
     return loss, stats
 
 
-def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict, Optional[str]]:
+def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args: Args) -> tuple[dict, Optional[str]]:
     """update_epochs passes of shuffled minibatches, stopping before the step once approx_kl passes target_kl (under
     torchrun, over every rank's minibatch); returns the last stats and what became NaN/inf first, if anything."""
     b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
@@ -325,13 +334,15 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
         perm = torch.randperm(batch_size, device=b_obs.device)
         for start in range(0, batch_size, minibatch_size):
             mb = perm[start:start + minibatch_size]
-            _, newlogprob, entropy, newvalue = agent.get_action_and_value(b_obs[mb], b_actions[mb])
+            probs, newvalue = agent.distribution(b_obs[mb]), agent.get_value(b_obs[mb])
+            newlogprob, entropy = probs.log_prob(b_actions[mb]).sum(1), probs.entropy().sum(1)
+            mean_excess = (probs.mean - bounds[1]).clamp_min(0) + (bounds[0] - probs.mean).clamp_min(0)
             mb_adv = b_advantages[mb]
             if args.norm_adv:
                 mean, std = RANKS.mean_std(mb_adv)
                 mb_adv = (mb_adv - mean) / (std + 1e-8)
             loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy,
-                                   args)
+                                   mean_excess, args)
             clipfracs.append(stats["clipfrac"])
             if args.target_kl is not None and RANKS.mean(stats["approx_kl"]) > args.target_kl:
                 break
@@ -403,6 +414,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
     buf = Rollout.empty(args.num_steps, envs.num_envs, obs_shape, act_shape, device)
+    bounds = action_bounds(envs, device)
     # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
     next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
     next_done = torch.zeros(envs.num_envs, device=device)
@@ -461,7 +473,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 update_start = time.time()
                 agent.train()
                 torch.set_num_threads(update_threads)
-                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
+                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, bounds, args)
                 torch.set_num_threads(rollout_threads)
                 update_time = time.time() - update_start
                 episode_stats, signum, diverged = RANKS.agree(episode_stats, stop.signum, diverged)
@@ -640,6 +652,8 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     # Adam's first step is lr / (1 - beta1)
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
+    if not args.bounds_loss_coef >= 0:  # a negative one would reward the mean for leaving the bounds
+        fail(f"--bounds-loss-coef must be 0 (off) or positive, got {args.bounds_loss_coef}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
     if backend == "gpu":

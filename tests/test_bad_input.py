@@ -40,6 +40,8 @@ CHEAP = {
     "not_divisible": (["--num-envs", "2", "--num-steps", "50", "--num-minibatches", "3", "--total-timesteps", "1000"],
                       ["batch size 100", "not divisible by --num-minibatches 3"]),
     "evaluate_without_checkpoint": (["--evaluate"], ["--evaluate", "--checkpoint"]),
+    "negative_bounds_loss_coef": (["--num-envs", "2", "--bounds-loss-coef", "-0.1"],
+                                  ["--bounds-loss-coef must be 0 (off) or positive", "got -0.1"]),
 }
 
 

@@ -25,6 +25,9 @@ TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--np
 
 
 # ------------------------------------------------------------------------------------------ the update over 2 ranks
+BOUNDS = (-torch.ones(2), torch.ones(2))  # the action bounds of fixed_batch's 2-dim actions
+
+
 def fixed_batch():
     """An agent and a rollout of 16 steps of 4 envs (6-dim observations, 2-dim actions), all from fixed seeds."""
     torch.manual_seed(0)
@@ -47,14 +50,15 @@ def update(agent, buf, advantages, returns, target_kl) -> int:
     """ppo_update with full-batch minibatches (so that the order of the samples cannot matter); its optimizer steps."""
     args = ppo.Args(num_minibatches=1, update_epochs=4, target_kl=target_kl, learning_rate=1e-3)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    ppo.ppo_update(agent, optimizer, buf, advantages, returns, args)
+    ppo.ppo_update(agent, optimizer, buf, advantages, returns, BOUNDS, args)
     return int(next(iter(optimizer.state.values()))["step"]) if optimizer.state else 0
 
 
 def kl_of_each_share_after_one_step():
     agent, buf, advantages, returns = fixed_batch()
     update_args = ppo.Args(num_minibatches=1, update_epochs=1, target_kl=None, learning_rate=1e-3)
-    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns, update_args)
+    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns, BOUNDS,
+                   update_args)
     kls = []
     for share in (slice(0, 2), slice(2, 4)):
         with torch.no_grad():
