@@ -454,8 +454,9 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
         logger.text("hyperparameters", "|param|value|\n|-|-|\n" + table)
         try:
-            for iteration in range(completed + 1, args.num_iterations + 1):
-                if (iteration - 1) % args.eval_freq == 0 and not (iteration == completed + 1 and evaluated_already):
+            first_iteration = completed + 1
+            for iteration in range(first_iteration, args.num_iterations + 1):
+                if (iteration - 1) % args.eval_freq == 0 and not (iteration == first_iteration and evaluated_already):
                     evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
                 if args.anneal_lr:
                     frac = 1.0 - (iteration - 1.0) / args.num_iterations

@@ -289,7 +289,7 @@ def extended_then_sigterm(tmp_path_factory, run_a) -> Stopped:
     args = ["--resume", f"runs/{run_a[1].name}/final_ckpt.pt", "--total-timesteps", "100000"]
 
     def sigterm(live: LiveRun):
-        live.wait_for("iter 5/", timeout=180)
+        live.wait_for("iter 6/", timeout=180)  # after the evaluation at iteration 6's start
         workers = num_worker_processes(live)
         live.proc.send_signal(signal.SIGTERM)
         return len(workers)
@@ -493,10 +493,13 @@ def test_resume_of_a_finished_run_with_a_larger_total_continues_it(extended_then
 
 
 def test_resume_of_a_finished_run_logs_each_eval_step_once(extended_then_sigterm):
-    # final_ckpt.pt was written right after the evaluation at step 400, so the resumed run does not repeat it; the
-    # SIGTERM comes after iteration 5, before the next evaluation
-    steps = [s for s, _ in read_scalars(extended_then_sigterm.run_dir)["eval/success_once"]]
-    assert steps == [0, 100, 200, 300, 400], f"eval steps: {steps}"
+    # final_ckpt.pt was written right after the evaluation at step 400, so the resumed run does not repeat it, and
+    # evaluates again at every iteration after (--eval-freq 1): at least at step 500, iteration 6's start
+    stopped = extended_then_sigterm
+    steps = [s for s, _ in read_scalars(stopped.run_dir)["eval/success_once"]]
+    assert steps[:6] == [0, 100, 200, 300, 400, 500], f"eval steps: {steps}"
+    assert steps == [BATCH * i for i in range(len(steps))], f"eval steps: {steps}"
+    assert (stopped.run_dir / "ckpt_6.pt").exists()
 
 
 def test_resume_of_a_finished_run_with_the_same_total_fails_fast(tmp_path, run_a):
