@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import sys
 
+import pytest
 import torch
 
 from conftest import REPO
@@ -23,31 +24,31 @@ class StandStill:
         return torch.zeros(obs.shape[0], 8)
 
 
-def test_counts_the_steps_each_entry_held_per_episode():
+@pytest.fixture(scope="module")
+def standing_still():
+    """Two episodes (reset seeds 0 and 1) of StandStill on PickCube-v1."""
     env = stages.make_env("PickCube-v1")
     try:
-        episodes = stages.run_episodes(StandStill(), env, episodes=2, seed=0)
+        return stages.run_episodes(StandStill(), env, episodes=2, seed=0)
     finally:
         env.close()
-    counts = stages.stage_counts(episodes)
+
+
+def test_counts_the_steps_each_entry_held_per_episode(standing_still):
+    counts = stages.stage_counts(standing_still)
     assert {"is_grasped", "is_obj_placed", "is_robot_static", "success"} <= set(counts)
     assert all(len(steps) == 2 for steps in counts.values())
     assert counts["is_robot_static"] == [50, 50]  # every step of both 50-step episodes
     assert counts["is_grasped"] == [0, 0] and counts["success"] == [0, 0]
 
 
-def test_joint_speeds_are_read_at_the_steps_an_entry_held():
-    env = stages.make_env("PickCube-v1")
-    try:
-        episodes = stages.run_episodes(StandStill(), env, episodes=1, seed=0)
-    finally:
-        env.close()
+def test_joint_speeds_are_read_at_the_steps_an_entry_held(standing_still):
     # is_robot_static: every arm joint slower than 0.2 rad/s (the last two joints are the fingers)
-    steps, speeds, actions = stages.when_held(episodes, "is_robot_static")
-    assert steps == 50 and speeds.shape == (9,) and (speeds[:-2] < 0.2).all()
+    steps, speeds, actions = stages.when_held(standing_still, "is_robot_static")
+    assert steps == 100 and speeds.shape == (9,) and (speeds[:-2] < 0.2).all()
     assert torch.equal(actions, torch.zeros(8))
     # the steps are picked by the entry: held nowhere, nothing to summarise
-    assert stages.when_held(episodes, "is_grasped")[0] == 0
+    assert stages.when_held(standing_still, "is_grasped")[0] == 0
 
 
 def test_reads_a_checkpoint_and_prints_a_line_per_entry(tmp_path, capsys):
