@@ -336,7 +336,7 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args
             mb = perm[start:start + minibatch_size]
             probs, newvalue = agent.distribution(b_obs[mb]), agent.get_value(b_obs[mb])
             newlogprob, entropy = probs.log_prob(b_actions[mb]).sum(1), probs.entropy().sum(1)
-            mean_excess = (probs.mean - bounds[1]).clamp_min(0) + (bounds[0] - probs.mean).clamp_min(0)
+            mean_excess = probs.mean - torch.clamp(probs.mean, *bounds)  # 0 inside the bounds
             mb_adv = b_advantages[mb]
             if args.norm_adv:
                 mean, std = RANKS.mean_std(mb_adv)

@@ -20,11 +20,11 @@ def call(ratios, advantages, newvalue, oldvalue, returns, entropy, args, oldlogp
     ratios = torch.tensor(ratios, dtype=torch.float64)
     old = torch.tensor(oldlogprob, dtype=torch.float64) if oldlogprob is not None else torch.zeros_like(ratios)
     new = old + torch.log(ratios)
-    excess = torch.zeros(len(ratios), 2) if mean_excess is None else torch.tensor(mean_excess, dtype=torch.float64)
+    excess = torch.tensor(mean_excess if mean_excess is not None else [[0.0, 0.0]] * len(ratios), dtype=torch.float64)
     return ppo.ppo_loss(new, old, torch.tensor(advantages, dtype=torch.float64),
                         torch.tensor(newvalue, dtype=torch.float64).view(-1, 1),
                         torch.tensor(oldvalue, dtype=torch.float64), torch.tensor(returns, dtype=torch.float64),
-                        torch.tensor(entropy, dtype=torch.float64), excess.double(), args)
+                        torch.tensor(entropy, dtype=torch.float64), excess, args)
 
 
 def close(a, b):
