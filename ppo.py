@@ -121,6 +121,10 @@ class Args:
     """coefficient of a penalty on the policy's mean outside the action bounds (its squared excess, summed over the
     action's dimensions): past a bound every sampled action clips to the same one, so nothing else pulls the mean
     back"""
+    mean_l2_coef: Optional[float] = None
+    """coefficient of a penalty on the policy's squared mean (summed over the action's dimensions), pulling actions
+    toward 0, i.e. "hold still" under a delta controller: joints the reward cannot see stop drifting (default: 0 on
+    GPU, 0.01 on CPU)"""
     vf_coef: float = 0.5
     """coefficient of the value loss"""
     max_grad_norm: float = 0.5
@@ -292,9 +296,9 @@ def compute_gae(rewards, values, dones, final_values, next_value, next_done, gam
 
 
 # ---------------------------------------------------------------------------------------------------------- PPO update
-def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, mean_excess, args: Args):
-    """The clipped surrogate, the (optionally clipped) value loss, the entropy bonus and the penalty on the policy
-    mean's excess over the action bounds; returns (loss, stats)."""
+def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, mean, bounds, args: Args):
+    """The clipped surrogate, the (optionally clipped) value loss, the entropy bonus and the two penalties on the
+    policy's mean: its excess over the action bounds and its square; returns (loss, stats)."""
     logratio = newlogprob - oldlogprob
     ratio = logratio.exp()
     clipped_ratio = torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
@@ -307,11 +311,13 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     else:
         v_loss = 0.5 * v_loss_unclipped.mean()
     entropy_loss = entropy.mean()
-    bounds_loss = (mean_excess ** 2).sum(1).mean()
-    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss + args.bounds_loss_coef * bounds_loss
+    bounds_loss = ((mean - torch.clamp(mean, *bounds)) ** 2).sum(1).mean()  # 0 inside the bounds
+    mean_l2_loss = (mean ** 2).sum(1).mean()
+    loss = (pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
+            + args.bounds_loss_coef * bounds_loss + args.mean_l2_coef * mean_l2_loss)
     with torch.no_grad():
         stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
-                     bounds_loss=bounds_loss.detach(),
+                     bounds_loss=bounds_loss.detach(), mean_l2_loss=mean_l2_loss.detach(),
                      old_approx_kl=(-logratio).mean(),
                      approx_kl=((ratio - 1) - logratio).mean(),
                      clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
@@ -336,13 +342,12 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args
             mb = perm[start:start + minibatch_size]
             probs, newvalue = agent.distribution(b_obs[mb]), agent.get_value(b_obs[mb])
             newlogprob, entropy = probs.log_prob(b_actions[mb]).sum(1), probs.entropy().sum(1)
-            mean_excess = probs.mean - torch.clamp(probs.mean, *bounds)  # 0 inside the bounds
             mb_adv = b_advantages[mb]
             if args.norm_adv:
                 mean, std = RANKS.mean_std(mb_adv)
                 mb_adv = (mb_adv - mean) / (std + 1e-8)
             loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy,
-                                   mean_excess, args)
+                                   probs.mean, bounds, args)
             clipfracs.append(stats["clipfrac"])
             if args.target_kl is not None and RANKS.mean(stats["approx_kl"]) > args.target_kl:
                 break
@@ -608,8 +613,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # ------------------------------------------------------------------------------------------------ Arguments and checks
 # Upstream's defaults on GPU. CPU simulation affords a few envs only, and their small batches made PPO unstable; a
 # 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (docs/design.md, "The CPU preset").
-GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4)
-CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8)  # num_envs: cpu_default_num_envs()
+GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
+CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
 
@@ -653,8 +658,9 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     # Adam's first step is lr / (1 - beta1)
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
-    if not args.bounds_loss_coef >= 0:  # a negative one would reward the mean for leaving the bounds
-        fail(f"--bounds-loss-coef must be 0 (off) or positive, got {args.bounds_loss_coef}")
+    for name in ("bounds_loss_coef", "mean_l2_coef"):  # a negative penalty would reward what it is meant to stop
+        if not getattr(args, name) >= 0:
+            fail(f"--{name.replace('_', '-')} must be 0 (off) or positive, got {getattr(args, name)}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
     if backend == "gpu":
@@ -708,7 +714,8 @@ def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
         fail(f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
              f"--checkpoint {path}")
     names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
-    args = Args(**{k: v for k, v in ckpt["args"].items() if k in names})
+    saved = {"mean_l2_coef": 0.0, **ckpt["args"]}  # runs checkpointed before the penalty existed trained without it
+    args = Args(**{k: v for k, v in saved.items() if k in names})
     for name in given & names:
         setattr(args, name, getattr(cli, name))
     args.resume, args.checkpoint = cli.resume, None

@@ -9,6 +9,7 @@ def test_gpu_keeps_upstream_defaults():
     args, backend = ppo.resolve_args(ppo.Args(), cuda_available=True)
     assert backend == "gpu"
     assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (512, 50, 32, 4)
+    assert args.mean_l2_coef == 0.0
     assert args.capture_video is True
     assert args.batch_size == 512 * 50 and args.minibatch_size == 512 * 50 // 32
 
@@ -17,14 +18,15 @@ def test_cpu_preset_applies_where_no_flag_was_given():
     args, backend = ppo.resolve_args(ppo.Args(), cuda_available=False)
     assert backend == "cpu"
     assert args.num_envs == ppo.cpu_default_num_envs(args.num_eval_envs)
-    assert (args.num_steps, args.num_minibatches, args.update_epochs) == (100, 4, 8)
+    assert (args.num_steps, args.num_minibatches, args.update_epochs, args.mean_l2_coef) == (100, 4, 8, 0.01)
     assert args.capture_video is False, "lavapipe video is off by default on CPU"
 
 
 def test_cpu_preset_never_overrides_a_given_flag():
-    cli = ppo.Args(num_envs=3, num_steps=40, num_minibatches=3, update_epochs=2, capture_video=True)
+    cli = ppo.Args(num_envs=3, num_steps=40, num_minibatches=3, update_epochs=2, capture_video=True, mean_l2_coef=0.0)
     args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"capture_video"}))
     assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (3, 40, 3, 2)
+    assert args.mean_l2_coef == 0.0
     assert args.capture_video is True
 
 

@@ -42,6 +42,8 @@ CHEAP = {
     "evaluate_without_checkpoint": (["--evaluate"], ["--evaluate", "--checkpoint"]),
     "negative_bounds_loss_coef": (["--num-envs", "2", "--bounds-loss-coef", "-0.1"],
                                   ["--bounds-loss-coef must be 0 (off) or positive", "got -0.1"]),
+    "negative_mean_l2_coef": (["--num-envs", "2", "--mean-l2-coef", "-1e-3"],
+                              ["--mean-l2-coef must be 0 (off) or positive", "got -0.001"]),
 }
 
 

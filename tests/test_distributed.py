@@ -48,7 +48,7 @@ def fixed_batch():
 
 def update(agent, buf, advantages, returns, target_kl) -> int:
     """ppo_update with full-batch minibatches (so that the order of the samples cannot matter); its optimizer steps."""
-    args = ppo.Args(num_minibatches=1, update_epochs=4, target_kl=target_kl, learning_rate=1e-3)
+    args = ppo.Args(num_minibatches=1, update_epochs=4, target_kl=target_kl, learning_rate=1e-3, mean_l2_coef=0.01)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
     ppo.ppo_update(agent, optimizer, buf, advantages, returns, BOUNDS, args)
     return int(next(iter(optimizer.state.values()))["step"]) if optimizer.state else 0
@@ -56,7 +56,7 @@ def update(agent, buf, advantages, returns, target_kl) -> int:
 
 def kl_of_each_share_after_one_step():
     agent, buf, advantages, returns = fixed_batch()
-    update_args = ppo.Args(num_minibatches=1, update_epochs=1, target_kl=None, learning_rate=1e-3)
+    update_args = ppo.Args(num_minibatches=1, update_epochs=1, target_kl=None, learning_rate=1e-3, mean_l2_coef=0.01)
     ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns, BOUNDS,
                    update_args)
     kls = []

@@ -528,6 +528,17 @@ def test_resume_overrides_with_every_flag_given_even_at_its_default_value():
     assert args.resume == "runs/x/final_ckpt.pt" and args.checkpoint is None
 
 
+def test_resuming_a_checkpoint_from_before_the_mean_l2_penalty_keeps_it_off():
+    import ppo
+
+    saved = dataclasses.asdict(ppo.Args(total_timesteps=400, num_envs=2))
+    del saved["mean_l2_coef"]  # as written by ppo.py before the flag existed
+    cli = ppo.Args(resume="runs/x/final_ckpt.pt")
+    args = ppo.resumed_args(cli, {"resume"}, dict(args=saved, iteration=4), "runs/x/final_ckpt.pt")
+    args, _ = ppo.resolve_args(args, cuda_available=False, given=frozenset(f.name for f in dataclasses.fields(ppo.Args)))
+    assert args.mean_l2_coef == 0.0, "the CPU preset's penalty would change the resumed run's loss"
+
+
 # --------------------------------------------------------------------------------------------------- 3. atomic writes
 def test_no_tmp_files_remain(run_a, interrupted_b, resumed_b, extended_then_sigterm):
     for run_dir in (run_a[1], interrupted_b.run_dir, extended_then_sigterm.run_dir):
