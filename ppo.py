@@ -612,7 +612,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # ============================================================================================ Supporting code
 # ------------------------------------------------------------------------------------------------ Arguments and checks
 # Upstream's defaults on GPU. CPU simulation affords a few envs only, and their small batches made PPO unstable; a
-# 1600-step batch in minibatches of 400 learned PushCube-v1 and held it (docs/design.md, "The CPU preset").
+# 1600-step batch in minibatches of 400 learned PushCube-v1 and held it, and a pull of the mean toward 0 let
+# PickCube-v1's arm keep still at the goal (docs/design.md, "The CPU preset").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
