@@ -56,6 +56,9 @@ def main():
     parser.add_argument("--until-minutes", type=float, default=math.inf,
                         help="ignore what the runs logged after this many minutes of wall time")
     args = parser.parse_args()
+    missing = [str(run) for run in args.runs if not run.is_dir()]
+    if missing:  # TensorBoard's reader would end in a traceback
+        parser.exit(1, f"error: no run directory {', '.join(missing)}; pass runs/<run_name> folders of ppo.py runs\n")
     print(f"{'run':44s} {'steps':>9s} {'SPS':>6s} {'final':>5s} {'steps@thr':>9s} {'min@thr':>7s} {'end@thr':>7s} "
           f"{'mean after':>10s} {'end after':>9s}")
     for run in args.runs:

@@ -45,3 +45,14 @@ def test_a_run_that_never_reaches_the_threshold(tmp_path):
     s = summarize.summarize(tmp_path, threshold=0.9)
     assert s["steps_to_threshold"] is None and s["evals_after"] == []
     assert math.isnan(s["mean_after"]) and math.isnan(s["at_end_at_threshold"])
+
+
+def test_a_missing_run_directory_is_one_line(tmp_path):
+    import subprocess
+
+    write_run(tmp_path / "real", [(0, 0, 0.5, 0.25)])
+    result = subprocess.run([sys.executable, str(REPO / "benchmarks" / "summarize.py"), str(tmp_path / "real"),
+                             str(tmp_path / "gone")], capture_output=True, text=True, timeout=60)
+    assert result.returncode == 1 and result.stdout == ""
+    assert result.stderr.strip() == (f"error: no run directory {tmp_path / 'gone'}; pass runs/<run_name> folders of "
+                                     "ppo.py runs"), result.stderr
