@@ -13,18 +13,21 @@ logs, torchrun's ranks, signals.
 
 from __future__ import annotations
 import contextlib
+import datetime
 import difflib
 import functools
 import io
 import json
 import multiprocessing as mp
 import os
+import pickle
+import pickletools
 import random
-import re
 import signal
 import sys
 import threading
 import time
+import zipfile
 from collections import defaultdict
 from dataclasses import asdict, dataclass, fields
 from pathlib import Path
@@ -70,6 +73,9 @@ class Args:
     env_worker_timeout: float = 300.0
     """seconds a CPU env worker process may take to answer (a reset, a step, a whole rollout of --num-steps steps)
     before it counts as hung"""
+    rank_timeout: float = 1800.0
+    """torchrun: seconds a rank waits for the others in one exchange (while rank 0 evaluates and writes checkpoints,
+    the others wait in the next) before the job ends"""
 
     env_id: str = "PickCube-v1"
     """the ManiSkill task id"""
@@ -117,10 +123,6 @@ class Args:
     """clip the value loss as in the PPO paper's implementation"""
     ent_coef: float = 0.0
     """coefficient of the entropy bonus"""
-    bounds_loss_coef: float = 0.0
-    """coefficient of a penalty on the policy's mean outside the action bounds (its squared excess, summed over the
-    action's dimensions): past a bound every sampled action clips to the same one, so nothing else pulls the mean
-    back"""
     mean_l2_coef: Optional[float] = None
     """coefficient of a penalty on the policy's squared mean (summed over the action's dimensions), pulling actions
     toward 0, i.e. "hold still" under a delta controller: joints the reward cannot see stop drifting (default: 0 on
@@ -148,7 +150,7 @@ class Args:
     minibatch_size: int = 0
     """(computed) batch_size // num_minibatches"""
     num_iterations: int = 0
-    """(computed) total_timesteps // batch_size"""
+    """(computed) the last iteration: the run's iterations so far plus the batches that fit in total_timesteps"""
 
 
 # --------------------------------------------------------------------------------------------------------------- Agent
@@ -278,7 +280,7 @@ def compute_gae(rewards, values, dones, final_values, next_value, next_done, gam
     num_steps = rewards.shape[0]
     advantages = torch.zeros_like(rewards)
     lastgaelam = torch.zeros_like(next_value)
-    lam_coef_sum = reward_term_sum = value_term_sum = torch.zeros_like(next_value)
+    lam_coef_sum, reward_term_sum, value_term_sum = (torch.zeros_like(next_value) for _ in range(3))
     for t in reversed(range(num_steps)):
         next_not_done = 1.0 - (next_done if t == num_steps - 1 else dones[t + 1])
         next_values = next_value if t == num_steps - 1 else values[t + 1]
@@ -296,9 +298,9 @@ def compute_gae(rewards, values, dones, final_values, next_value, next_done, gam
 
 
 # ---------------------------------------------------------------------------------------------------------- PPO update
-def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, mean, bounds, args: Args):
-    """The clipped surrogate, the (optionally clipped) value loss, the entropy bonus and the two penalties on the
-    policy's mean: its excess over the action bounds and its square; returns (loss, stats)."""
+def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, mean, args: Args):
+    """The clipped surrogate, the (optionally clipped) value loss, the entropy bonus and the penalty on the policy's
+    squared mean; returns (loss, stats)."""
     logratio = newlogprob - oldlogprob
     ratio = logratio.exp()
     clipped_ratio = torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
@@ -311,20 +313,18 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     else:
         v_loss = 0.5 * v_loss_unclipped.mean()
     entropy_loss = entropy.mean()
-    bounds_loss = ((mean - torch.clamp(mean, *bounds)) ** 2).sum(1).mean()  # 0 inside the bounds
     mean_l2_loss = (mean ** 2).sum(1).mean()
-    loss = (pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss
-            + args.bounds_loss_coef * bounds_loss + args.mean_l2_coef * mean_l2_loss)
+    loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss + args.mean_l2_coef * mean_l2_loss
     with torch.no_grad():
         stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
-                     bounds_loss=bounds_loss.detach(), mean_l2_loss=mean_l2_loss.detach(),
+                     mean_l2_loss=mean_l2_loss.detach(),
                      old_approx_kl=(-logratio).mean(),
                      approx_kl=((ratio - 1) - logratio).mean(),
                      clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
     return loss, stats
 
 
-def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args: Args) -> tuple[dict, Optional[str]]:
+def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict, Optional[str]]:
     """update_epochs passes of shuffled minibatches, stopping before the step once approx_kl passes target_kl (under
     torchrun, over every rank's minibatch); returns the last stats and what became NaN/inf first, if anything."""
     b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
@@ -336,6 +336,7 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args
     nonfinite = dict(loss=no(), gradients=no())  # flags kept on the device: no sync per minibatch
     batch_size = len(b_obs)  # this rank's share of the batch under torchrun: each minibatch takes a share from each
     minibatch_size = batch_size // args.num_minibatches
+    kl_stop = False
     for _epoch in range(args.update_epochs):
         perm = torch.randperm(batch_size, device=b_obs.device)
         for start in range(0, batch_size, minibatch_size):
@@ -347,9 +348,10 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args
                 mean, std = RANKS.mean_std(mb_adv)
                 mb_adv = (mb_adv - mean) / (std + 1e-8)
             loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy,
-                                   probs.mean, bounds, args)
+                                   probs.mean, args)
             clipfracs.append(stats["clipfrac"])
-            if args.target_kl is not None and RANKS.mean(stats["approx_kl"]) > args.target_kl:
+            kl_stop = args.target_kl is not None and bool(RANKS.mean(stats["approx_kl"]) > args.target_kl)
+            if kl_stop:
                 break
             optimizer.zero_grad()
             loss.backward()
@@ -358,9 +360,8 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, bounds, args
             nonfinite["loss"] |= ~torch.isfinite(loss)
             nonfinite["gradients"] |= ~torch.isfinite(grad_norm)
             optimizer.step()
-        else:
-            continue
-        break
+        if kl_stop:
+            break
     y_pred, y_true = b_values, b_returns
     var_y = y_true.var()
     out = {k: float(v) for k, v in stats.items()}
@@ -415,11 +416,11 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     if args.resume and ckpt.get("ranks", 1) != RANKS.world:
         RANKS.print(f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
                     f"{envs.num_envs} of its {args.num_envs} envs each")
-    RANKS.seed_apart()  # after the weights exist (the same on every rank): each rank's own action noise
+    RANKS.start_alike(agent)
+    RANKS.seed_apart()  # each rank's own action noise
 
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
     buf = Rollout.empty(args.num_steps, envs.num_envs, obs_shape, act_shape, device)
-    bounds = action_bounds(envs, device)
     # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
     next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
     next_done = torch.zeros(envs.num_envs, device=device)
@@ -463,9 +464,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             for iteration in range(first_iteration, args.num_iterations + 1):
                 if (iteration - 1) % args.eval_freq == 0 and not (iteration == first_iteration and evaluated_already):
                     evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
-                if args.anneal_lr:
-                    frac = 1.0 - (iteration - 1.0) / args.num_iterations
-                    optimizer.param_groups[0]["lr"] = frac * args.learning_rate
+                if args.anneal_lr:  # what a fresh run of this --total-timesteps has at this step
+                    optimizer.param_groups[0]["lr"] = (1.0 - global_step / args.total_timesteps) * args.learning_rate
 
                 rollout_start = time.time()
                 agent.eval()
@@ -479,9 +479,11 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 update_start = time.time()
                 agent.train()
                 torch.set_num_threads(update_threads)
-                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, bounds, args)
+                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
                 torch.set_num_threads(rollout_threads)
                 update_time = time.time() - update_start
+                if eval_envs is not None:  # an idle eval worker's death would show only at the next evaluation
+                    eval_envs.check_workers()
                 episode_stats, signum, diverged = RANKS.agree(episode_stats, stop.signum, diverged)
                 if diverged:
                     fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
@@ -496,14 +498,13 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
                 logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time,
                                             update_time=update_time), global_step)
-                eta = elapsed / (iteration - start_step // args.batch_size) * (args.num_iterations - iteration)
+                eta = elapsed / (iteration - first_iteration + 1) * (args.num_iterations - iteration)
                 RANKS.print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
                             f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}")
                 if signum is not None:
                     stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
         except EnvWorkerError as e:
             stop_with_checkpoint(str(e), 1)
-        RANKS.check_same_parameters(agent)
         evaluate_and_checkpoint("final_ckpt.pt")
     RANKS.print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once "
                 f"{eval_success:.2f}" + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
@@ -526,9 +527,12 @@ def main(argv: Optional[list[str]] = None):
     args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
     if args.evaluate and RANKS.world > 1:
         fail("--evaluate runs in one process: run it without torchrun")
-    if args.resume and ckpt["iteration"] >= args.num_iterations:
-        fail(f"{args.resume} has already completed {ckpt['iteration']} of {args.num_iterations} iterations; pass a "
-             "larger --total-timesteps to train further")
+    if args.resume:  # the run goes on from its step with the batches that fit, whatever their size now
+        args.num_iterations = ckpt["iteration"] + (args.total_timesteps - ckpt["global_step"]) // args.batch_size
+        if args.num_iterations <= ckpt["iteration"]:
+            fail(f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps "
+                 f"{args.total_timesteps} steps, with no room for a batch of {args.batch_size}; pass a larger "
+                 "--total-timesteps to train further")
     envs = eval_envs = run_dir = None
     try:
         # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
@@ -536,6 +540,8 @@ def main(argv: Optional[list[str]] = None):
             check_env_id(args.env_id)
             if args.checkpoint:
                 ckpt = load_checkpoint(args.checkpoint)
+            device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
+            RANKS.start(device, args.rank_timeout)
             if args.evaluate:
                 trajectory = eval_output_dir(args) / "trajectory.h5"
                 if args.save_trajectory and trajectory.exists():
@@ -553,13 +559,12 @@ def main(argv: Optional[list[str]] = None):
             torch.backends.cudnn.deterministic = args.torch_deterministic
             # NaNs are caught after each update by the divergence check; validating every distribution only costs time
             torch.distributions.Distribution.set_default_validate_args(False)
-            device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
             if backend == "cpu":
                 torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
-            RANKS.start(device)
 
             if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
-                train_videos = dict(output_dir=run_dir / "train_videos", save_video=True, save_trajectory=False)
+                videos = run_dir / "train_videos" / (f"rank{RANKS.rank}" if RANKS.world > 1 else "")
+                train_videos = dict(output_dir=videos, save_video=True, save_trajectory=False)
                 envs = make_envs(args, backend, args.num_envs // RANKS.world, device, for_eval=False,
                                  record=train_videos if args.save_train_video_freq else None)
             if RANKS.main:  # the other ranks of a torchrun job train only
@@ -642,6 +647,10 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     if args.sim_backend == "gpu" and not cuda_available:
         fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
     backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
+    gpus = torch.cuda.device_count() if cuda_available and args.cuda else 0
+    if RANKS.world > 1 and 0 < gpus < RANKS.local_world:  # local rank r trains on GPU r
+        fail(f"this node has {gpus} GPU(s) for the {RANKS.local_world} ranks torchrun started on it; pass "
+             f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU", every_rank=True)
     cpu_envs = cpu_default_num_envs(args.num_eval_envs) * RANKS.nodes  # --num-envs counts every rank's envs
     defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     preset = [f"{k}={v}" for k, v in defaults.items() if getattr(args, k) is None]
@@ -659,9 +668,11 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     # Adam's first step is lr / (1 - beta1)
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
-    for name in ("bounds_loss_coef", "mean_l2_coef"):  # a negative penalty would reward what it is meant to stop
-        if not getattr(args, name) >= 0:
-            fail(f"--{name.replace('_', '-')} must be 0 (off) or positive, got {getattr(args, name)}")
+    for name in ("env_worker_timeout", "rank_timeout"):
+        if not getattr(args, name) > 0:
+            fail(f"--{name.replace('_', '-')} must be a positive number of seconds, got {getattr(args, name)}")
+    if not args.mean_l2_coef >= 0:  # a negative penalty would reward what it is meant to stop
+        fail(f"--mean-l2-coef must be 0 (off) or positive, got {args.mean_l2_coef}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
     if backend == "gpu":
@@ -760,7 +771,8 @@ def run_directory(args: Args) -> Path:
     an earlier run's directory."""
     if args.resume:
         return Path(args.resume).parent
-    run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{int(time.time())}")
+    started = RANKS.from_main(int(time.time()))  # under torchrun, rank 0's clock names the run for every rank
+    run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{started}")
     earlier = latest_checkpoint(run_dir)
     if earlier:
         fail(f"{run_dir} already holds a run; continue it with --resume {earlier}, or pick another --exp-name")
@@ -804,7 +816,8 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         first = RANKS.rank * workers  # worker w of rank r is worker r * workers + w of the job
         torch_seeds = [int(np.random.SeedSequence([args.seed, for_eval, first + w]).generate_state(1)[0])
                        for w in range(workers)]
-        return EnvWorkerPool(cpu_env_fns(args, num_envs, for_eval, record), torch_seeds, args.env_worker_timeout)
+        return EnvWorkerPool(cpu_env_fns(args, num_envs, for_eval, record), torch_seeds, args.env_worker_timeout,
+                             name="CPU eval env worker" if for_eval else "CPU env worker")
     except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
@@ -850,7 +863,7 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Option
     if isinstance(env.action_space, gym.spaces.Dict):
         env = FlattenActionSpaceWrapper(env)
     if record is not None:
-        env = RecordEpisode(env, video_fps=30, **record)
+        env = RecordEpisode(env, video_fps=30, avoid_overwriting_video=True, **record)  # a resumed run's go on
     return env
 
 
@@ -904,6 +917,9 @@ class LocalEnvs:
         """One step with no bookkeeping, for benchmarks: observations, rewards, terminations, truncations."""
         return self.envs.step(actions)[:4]
 
+    def check_workers(self):
+        """Nothing to check: these envs live in this process."""
+
     def close(self):
         self.envs.close()
 
@@ -950,12 +966,13 @@ class EnvWorkerPool:
     the pipes per step. A worker that dies, hangs past `timeout` seconds for one answer or raises becomes one
     EnvWorkerError naming it."""
 
-    def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float):
+    def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float, name: str = "CPU env worker"):
         start_fork_server()
         context = mp.get_context("forkserver")
         per_worker = len(env_fns) // len(torch_seeds)
         self.groups = [slice(w * per_worker, (w + 1) * per_worker) for w in range(len(torch_seeds))]
-        self.num_envs, self.timeout, self.failed, self.pipes, self.processes = len(env_fns), timeout, False, [], []
+        self.num_envs, self.timeout, self.name, self.failed = len(env_fns), timeout, name, False
+        self.pipes, self.processes = [], []
         for group, torch_seed in zip(self.groups, torch_seeds):
             pipe, child_pipe = context.Pipe()
             process = context.Process(target=env_worker, args=(child_pipe, env_fns[group], torch_seed), daemon=True)
@@ -1009,6 +1026,12 @@ class EnvWorkerPool:
         self._send([("raw_step", actions[group].cpu().numpy()) for group in self.groups])
         return tuple(torch.from_numpy(np.concatenate(parts)) for parts in zip(*self._answers()))
 
+    def check_workers(self):
+        """Raises the EnvWorkerError of a worker that died while it had nothing to do."""
+        for worker, process in enumerate(self.processes):
+            if not process.is_alive():
+                raise self._failure(worker, None)
+
     def _send(self, messages: list):
         for worker, message in enumerate(messages):
             try:
@@ -1034,7 +1057,7 @@ class EnvWorkerPool:
     def _failure(self, worker: int, error: Optional[str]) -> EnvWorkerError:
         self.failed = True
         process = self.processes[worker]
-        name = f"CPU env worker {worker} (pid {process.pid})"
+        name = f"{self.name} {worker} (pid {process.pid})"
         if error is not None:
             return EnvWorkerError(f"{name} failed: {error}")
         process.join(1.0)  # a dying worker's exit code comes shortly
@@ -1191,18 +1214,31 @@ def load_checkpoint(path: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
-        # torch wraps the unpickler's reason in advice to load with weights_only=False: never do that with such a file
-        pickled = re.search(r"Unsupported global: GLOBAL (\S+)", str(e))
-        if pickled:
-            fail(f"checkpoint {path} holds a pickled Python object ({pickled.group(1)}), not only tensors; ppo.py "
-                 "loads weights only, as unpickling such a file can run any code: use a checkpoint of ppo.py or a "
-                 "state_dict")
-        detail = str(e).split("WeightsUnpickler error:")[-1].strip().splitlines() or ["no detail"]
-        fail(f"checkpoint {path} cannot be read ({type(e).__name__}: {detail[0]}); it is truncated, corrupted or not a "
+        # the weights-only unpickler refused something: torch's words advise loading it unsafely, so name it ourselves
+        objects = pickled_objects(path) if isinstance(e, pickle.UnpicklingError) else []
+        if objects:
+            fail(f"checkpoint {path} holds pickled Python objects ({', '.join(objects[:3])}), not only tensors; "
+                 "ppo.py loads weights only, as unpickling such a file can run any code: use a ppo.py checkpoint")
+        detail = "" if isinstance(e, pickle.UnpicklingError) else f": {str(e).split('. ')[0].splitlines()[0]}"
+        fail(f"checkpoint {path} cannot be read ({type(e).__name__}{detail}); it is truncated, corrupted or not a "
              "ppo.py checkpoint")
     if not isinstance(ckpt, dict):
         fail(f"checkpoint {path} holds a {type(ckpt).__name__}, not a ppo.py checkpoint")
     return ckpt if "agent" in ckpt else dict(agent=ckpt)
+
+
+def pickled_objects(path: str) -> list[str]:
+    """The Python objects, other than torch's own and OrderedDict, that the pickle in a torch.save file imports."""
+    with zipfile.ZipFile(path) if zipfile.is_zipfile(path) else contextlib.nullcontext() as archive:
+        data = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl"))) if archive else b""
+    names, strings = [], []
+    with contextlib.suppress(Exception):  # a stream cut short: what came before the cut
+        for opcode, arg, _ in pickletools.genops(data):
+            if opcode.name in ("GLOBAL", "STACK_GLOBAL"):  # "module name", or the two strings pushed before it
+                names.append(arg.replace(" ", ".") if opcode.name == "GLOBAL" else ".".join(strings[-2:]))
+            elif isinstance(arg, str):
+                strings.append(arg)
+    return [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch" and n != "collections.OrderedDict"]
 
 
 def load_agent(agent, ckpt: dict, path: str, envs):
@@ -1334,13 +1370,14 @@ class Ranks:
         if self.nodes > 1:
             self.launcher = f"torchrun --nnodes {self.nodes} --nproc-per-node {self.local_world} <rendezvous flags>"
 
-    def start(self, device: torch.device):
-        """Joins the job: NCCL between GPUs, gloo between CPUs."""
+    def start(self, device: torch.device, timeout: float):
+        """Joins the job: NCCL between GPUs, gloo between CPUs; an exchange that waits `timeout` seconds fails."""
         if self.world > 1:
             if device.type == "cuda":
                 torch.cuda.set_device(device)
             with self.reaching_the_others():
-                torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo")
+                torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo",
+                                                     timeout=datetime.timedelta(seconds=timeout))
 
     @contextlib.contextmanager
     def reaching_the_others(self):
@@ -1349,7 +1386,8 @@ class Ranks:
             yield
         except RuntimeError as e:
             reason = str(e).split("] ", 1)[-1].split(". ")[0]
-            raise RankError(f"lost the other ranks of this torchrun job ({reason})") from None
+            raise RankError(f"lost the other ranks of this torchrun job ({reason}): one died, or kept the others "
+                            "waiting past --rank-timeout") from None
 
     def stop(self):
         if self.world > 1 and torch.distributed.is_initialized():
@@ -1362,6 +1400,24 @@ class Ranks:
     def print(self, line: str):
         if self.main:
             print(line, flush=True)
+
+    def from_main(self, value):
+        """The main rank's `value` (any picklable object), on every rank."""
+        if self.world == 1:
+            return value
+        box = [value]
+        with self.reaching_the_others():
+            torch.distributed.broadcast_object_list(box, 0)
+        return box[0]
+
+    def start_alike(self, agent):
+        """Gives every rank the main rank's parameters, so that the averaged gradients keep them identical."""
+        if self.world > 1:
+            params = list(agent.parameters())
+            flat = torch.nn.utils.parameters_to_vector(params).detach()
+            with self.reaching_the_others():
+                torch.distributed.broadcast(flat, 0)
+            torch.nn.utils.vector_to_parameters(flat, params)
 
     def seed_apart(self):
         """Gives each rank its own action noise and env resets, deterministically for a seed and world size."""
@@ -1405,17 +1461,6 @@ class Ranks:
             merged.count += count
         signals = [s for _, _, s, _ in everyone if s is not None]
         return merged, (signals[0] if signals else None), next((d for *_, d in everyone if d), None)
-
-    def check_same_parameters(self, agent):
-        """The gradient averaging keeps every rank's parameters identical: a rank whose parameters differ is a bug."""
-        if self.world > 1:
-            flat = torch.nn.utils.parameters_to_vector(agent.parameters()).detach()
-            main = flat.clone()
-            with self.reaching_the_others():
-                torch.distributed.broadcast(main, 0)
-            if self.mean(torch.tensor([float(torch.equal(main, flat))], device=flat.device)) != 1:
-                raise RuntimeError("the ranks' parameters differ after training")
-            self.print(f"the {self.world} ranks' parameters are identical")
 
 
 class RankError(RuntimeError):

@@ -1,9 +1,14 @@
-"""Run by test_distributed.py under torchrun (gloo): ppo_update on this rank's share of the envs of one fixed batch
-(tests/test_distributed.py's fixed_batch), then writes this rank's parameters and optimizer step count to
-OUT_DIR/rank{RANK}.pt."""
+"""Run by test_distributed.py under torchrun (gloo): `ddp_checks.py CHECK OUT_DIR [TARGET_KL]` does one thing on every
+rank and writes what this rank ended with to OUT_DIR/rank{RANK}.pt:
+  update      ppo_update on this rank's share of the envs of one fixed batch (test_distributed.py's fixed_batch):
+              this rank's parameters and optimizer step count
+  same_start  an Agent from a seed of this rank's own, then RANKS.start_alike: its parameters
+  run_dir     run_directory of a run with no --exp-name, with this rank's clock set 1,000 s after rank 0's: its name
+"""
 
 import os
 import sys
+import time
 from pathlib import Path
 
 import torch
@@ -15,16 +20,37 @@ from test_distributed import fixed_batch, update  # noqa: E402
 
 
 def main():
-    out_dir, target_kl = Path(sys.argv[1]), float(sys.argv[2]) if sys.argv[2] != "none" else None
-    ppo.RANKS.start(torch.device("cpu"))
+    check, out_dir = sys.argv[1], Path(sys.argv[2])
+    ppo.RANKS.start(torch.device("cpu"), timeout=60)
     rank, world = ppo.RANKS.rank, ppo.RANKS.world
-    agent, buf, advantages, returns = fixed_batch()
-    share = slice(rank * buf.obs.shape[1] // world, (rank + 1) * buf.obs.shape[1] // world)
-    part = ppo.Rollout(**{name: getattr(buf, name)[:, share] for name in ppo.Rollout.__dataclass_fields__})
-    steps = update(agent, part, advantages[:, share], returns[:, share], target_kl)
-    torch.save(dict(params=torch.nn.utils.parameters_to_vector(agent.parameters()).detach(), steps=steps),
-               out_dir / f"rank{os.environ['RANK']}.pt")
+    if check == "update":
+        target_kl = float(sys.argv[3]) if sys.argv[3] != "none" else None
+        agent, buf, advantages, returns = fixed_batch()
+        share = slice(rank * buf.obs.shape[1] // world, (rank + 1) * buf.obs.shape[1] // world)
+        part = ppo.Rollout(**{name: getattr(buf, name)[:, share] for name in ppo.Rollout.__dataclass_fields__})
+        steps = update(agent, part, advantages[:, share], returns[:, share], target_kl)
+        result = dict(params=torch.nn.utils.parameters_to_vector(agent.parameters()).detach(), steps=steps)
+    elif check == "same_start":
+        torch.manual_seed(100 + rank)
+        agent = ppo.Agent(agent_spaces())
+        ppo.RANKS.start_alike(agent)
+        result = dict(params=torch.nn.utils.parameters_to_vector(agent.parameters()).detach())
+    elif check == "run_dir":
+        now = time.time() + 1000 * rank
+        time.time = lambda: now
+        os.chdir(out_dir)
+        result = dict(name=str(ppo.run_directory(ppo.Args(env_id="PushCube-v1", seed=3))))
+    else:
+        sys.exit(f"unknown check {check!r}")
+    torch.save(result, out_dir / f"rank{os.environ['RANK']}.pt")
     ppo.RANKS.stop()
+
+
+def agent_spaces():
+    from types import SimpleNamespace
+
+    return SimpleNamespace(single_observation_space=SimpleNamespace(shape=(6,)),
+                           single_action_space=SimpleNamespace(shape=(2,)))
 
 
 if __name__ == "__main__":

@@ -81,3 +81,34 @@ def test_cpu_accepts_reconfiguring_envs_with_partial_resets(overrides):
 def test_evaluate_on_gpu_checks_only_the_eval_envs():
     args, _ = ppo.resolve_args(ppo.Args(evaluate=True, checkpoint="x.pt", reconfiguration_freq=5), cuda_available=True)
     assert args.evaluate
+
+
+def torchrun_rank(monkeypatch, rank: int, local_world: int, world: int):
+    """This process as rank `rank` of a torchrun job of `world` ranks, `local_world` of them on this node."""
+    environ = dict(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank % local_world),
+                   LOCAL_WORLD_SIZE=str(local_world))
+    monkeypatch.setattr(ppo, "RANKS", ppo.Ranks(environ))
+
+
+@pytest.mark.parametrize("rank", [0, 1])
+def test_more_ranks_on_a_node_than_gpus_is_refused_on_every_rank(monkeypatch, capsys, rank):
+    import torch
+
+    torchrun_rank(monkeypatch, rank, local_world=2, world=2)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
+    with pytest.raises(SystemExit) as exit_:
+        ppo.resolve_args(ppo.Args(sim_backend="cpu", num_envs=4), cuda_available=True)
+    assert exit_.value.code == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines == [f"error: rank {rank}: this node has 1 GPU(s) for the 2 ranks torchrun started on it; pass "
+                     "--nproc-per-node at most 1, or --no-cuda to train on CPU"]
+
+
+@pytest.mark.parametrize("cuda, gpus", [(True, 2), (False, 1)])
+def test_as_many_ranks_as_gpus_or_no_cuda_is_accepted(monkeypatch, cuda, gpus):
+    import torch
+
+    torchrun_rank(monkeypatch, 1, local_world=2, world=4)
+    monkeypatch.setattr(torch.cuda, "device_count", lambda: gpus)
+    _, backend = ppo.resolve_args(ppo.Args(sim_backend="cpu", num_envs=4, cuda=cuda), cuda_available=True)
+    assert backend == "cpu"

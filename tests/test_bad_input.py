@@ -40,8 +40,10 @@ CHEAP = {
     "not_divisible": (["--num-envs", "2", "--num-steps", "50", "--num-minibatches", "3", "--total-timesteps", "1000"],
                       ["batch size 100", "not divisible by --num-minibatches 3"]),
     "evaluate_without_checkpoint": (["--evaluate"], ["--evaluate", "--checkpoint"]),
-    "negative_bounds_loss_coef": (["--num-envs", "2", "--bounds-loss-coef", "-0.1"],
-                                  ["--bounds-loss-coef must be 0 (off) or positive", "got -0.1"]),
+    "rank_timeout_0": (["--num-envs", "2", "--rank-timeout", "0"],
+                       ["--rank-timeout must be a positive number of seconds", "got 0.0"]),
+    "negative_env_worker_timeout": (["--num-envs", "2", "--env-worker-timeout", "-1"],
+                                    ["--env-worker-timeout must be a positive number of seconds", "got -1.0"]),
     "negative_mean_l2_coef": (["--num-envs", "2", "--mean-l2-coef", "-1e-3"],
                               ["--mean-l2-coef must be 0 (off) or positive", "got -0.001"]),
 }
@@ -179,5 +181,5 @@ def test_resume_from_a_bare_state_dict(tmp_path, trained_multi):
 def test_resume_of_a_finished_run_asks_for_more_timesteps(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)  # 2 of 2 iterations done
     result = run_ppo(["--resume", str(ckpt), "--num-eval-envs", "1"], tmp_path, timeout=180)
-    assert_user_error(result, "already completed 2 of 2 iterations", "--total-timesteps")
+    assert_user_error(result, "has already trained 400 of --total-timesteps 400 steps", "--total-timesteps")
     assert not list(ckpt.parent.glob("events.out.tfevents.*"))

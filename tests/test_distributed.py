@@ -1,5 +1,5 @@
 """torchrun data parallelism on CPU (gloo, 2 ranks on this 2-core machine): the K-rank update equals the one-process
-update over the same data; a real 2-rank PushCube-v1 run logs once, keeps its ranks' parameters identical and leaves a
+update over the same data, from rank 0's parameters; a real 2-rank PushCube-v1 run logs once and leaves a
 checkpoint that --evaluate and --resume take; Ctrl-C stops every rank after the same iteration; a rank that dies ends
 the job in bounded time with nothing left running."""
 
@@ -25,9 +25,6 @@ TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--np
 
 
 # ------------------------------------------------------------------------------------------ the update over 2 ranks
-BOUNDS = (-torch.ones(2), torch.ones(2))  # the action bounds of fixed_batch's 2-dim actions
-
-
 def fixed_batch():
     """An agent and a rollout of 16 steps of 4 envs (6-dim observations, 2-dim actions), all from fixed seeds."""
     torch.manual_seed(0)
@@ -50,14 +47,14 @@ def update(agent, buf, advantages, returns, target_kl) -> int:
     """ppo_update with full-batch minibatches (so that the order of the samples cannot matter); its optimizer steps."""
     args = ppo.Args(num_minibatches=1, update_epochs=4, target_kl=target_kl, learning_rate=1e-3, mean_l2_coef=0.01)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5)
-    ppo.ppo_update(agent, optimizer, buf, advantages, returns, BOUNDS, args)
+    ppo.ppo_update(agent, optimizer, buf, advantages, returns, args)
     return int(next(iter(optimizer.state.values()))["step"]) if optimizer.state else 0
 
 
 def kl_of_each_share_after_one_step():
     agent, buf, advantages, returns = fixed_batch()
     update_args = ppo.Args(num_minibatches=1, update_epochs=1, target_kl=None, learning_rate=1e-3, mean_l2_coef=0.01)
-    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns, BOUNDS,
+    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns,
                    update_args)
     kls = []
     for share in (slice(0, 2), slice(2, 4)):
@@ -68,10 +65,10 @@ def kl_of_each_share_after_one_step():
     return kls
 
 
-def two_rank_update(tmp_path, target_kl):
-    result = subprocess.run([*TORCHRUN, str(Path(__file__).with_name("ddp_update_check.py")), str(tmp_path),
-                             "none" if target_kl is None else repr(target_kl)], capture_output=True, text=True,
-                            timeout=180, cwd=tmp_path)
+def two_rank_check(tmp_path, check, *extra):
+    """tests/ddp_checks.py CHECK under torchrun: what each of the 2 ranks ended with."""
+    result = subprocess.run([*TORCHRUN, str(Path(__file__).with_name("ddp_checks.py")), check, str(tmp_path), *extra],
+                            capture_output=True, text=True, timeout=180, cwd=tmp_path)
     assert result.returncode == 0, result.stdout + result.stderr
     return [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
 
@@ -86,10 +83,30 @@ def test_two_rank_update_equals_the_one_process_update(tmp_path, case):
     agent, buf, advantages, returns = fixed_batch()
     steps = update(agent, buf, advantages, returns, target_kl)
     reference = torch.nn.utils.parameters_to_vector(agent.parameters()).detach()
-    ranks = two_rank_update(tmp_path, target_kl)
+    ranks = two_rank_check(tmp_path, "update", "none" if target_kl is None else repr(target_kl))
     assert ranks[0]["steps"] == ranks[1]["steps"] == steps >= 2, ([r["steps"] for r in ranks], steps)
     assert torch.equal(ranks[0]["params"], ranks[1]["params"])
     torch.testing.assert_close(ranks[0]["params"], reference, rtol=1e-4, atol=1e-5)
+
+
+def test_every_rank_starts_from_rank_0s_parameters(tmp_path):
+    from ddp_checks import agent_spaces
+
+    ranks = two_rank_check(tmp_path, "same_start")  # rank r made its agent from seed 100 + r
+    assert torch.equal(ranks[0]["params"], ranks[1]["params"])
+    own = []
+    for seed in (100, 101):
+        torch.manual_seed(seed)
+        own.append(torch.nn.utils.parameters_to_vector(ppo.Agent(agent_spaces()).parameters()).detach())
+    # rank 0's (to float rounding: torchrun runs the ranks' orthogonal initialisation on one thread)
+    torch.testing.assert_close(ranks[1]["params"], own[0], rtol=0, atol=1e-5)
+    assert (ranks[1]["params"] - own[1]).abs().max() > 0.1
+
+
+def test_every_rank_names_a_new_run_with_rank_0s_time(tmp_path):
+    ranks = two_rank_check(tmp_path, "run_dir")  # rank 1's clock runs 1,000 s ahead of rank 0's
+    assert ranks[0]["name"] == ranks[1]["name"], ranks
+    assert re.fullmatch(r"runs/PushCube-v1__ppo__3__\d+", ranks[0]["name"]), ranks
 
 
 # ------------------------------------------------------------------------------------------- real 2-rank PushCube runs
@@ -111,7 +128,7 @@ def torchrun(args, cwd, timeout=300):
 @pytest.fixture(scope="module")
 def two_ranks(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("two_ranks")
-    result = torchrun(RUN + ["--total-timesteps", "800", "--exp-name", "ddp"], cwd)
+    result = torchrun(RUN + ["--total-timesteps", "800", "--exp-name", "ddp", "--save-train-video-freq", "4"], cwd)
     assert result.returncode == 0, result.describe()
     return cwd, cwd / "runs" / "ddp", result
 
@@ -122,12 +139,18 @@ def test_two_ranks_train_log_once_and_keep_one_set_of_parameters(two_ranks):
     assert len(list(run_dir.glob("events.out.tfevents.*"))) == 1  # the main rank's
     assert [int(m.group(1)) for m in ITER_LINE.finditer(result.stdout)] == [1, 2, 3, 4]  # printed once, not per rank
     assert "4 envs, 2 ranks" in result.stdout
-    assert "the 2 ranks' parameters are identical" in result.stdout
     assert "Traceback" not in result.stderr
     ckpt = torch.load(run_dir / "final_ckpt.pt", weights_only=True)
     assert ckpt["ranks"] == 2 and ckpt["global_step"] == 800 and ckpt["iteration"] == 4
     scalars = read_scalars(run_dir)
     assert [s for s, _ in scalars["losses/value_loss"]] == [200, 400, 600, 800]  # the global step: both ranks' envs
+
+
+def test_each_rank_records_its_training_videos_into_its_own_folder(two_ranks):
+    _, run_dir, _ = two_ranks
+    videos = sorted(str(p.relative_to(run_dir / "train_videos")) for p in (run_dir / "train_videos").rglob("*.mp4"))
+    # --save-train-video-freq 4: the first iteration's 50 steps of each of a rank's 2 envs, in a CPU env worker
+    assert videos == [f"rank{r}/env{i}/0.mp4" for r in range(2) for i in range(2)], videos
 
 
 def test_a_two_rank_checkpoint_evaluates_in_one_process(two_ranks):
@@ -157,7 +180,7 @@ def rank_processes(live) -> list[psutil.Process]:
                 ranks.append(p)
         except psutil.Error:
             pass
-    return ranks
+    return sorted(ranks, key=lambda p: int(p.environ()["RANK"]))  # ranks[r] is rank r
 
 
 def live_job(cwd, args, action, timeout=120):
@@ -234,3 +257,56 @@ def test_a_rank_that_dies_ends_the_job_with_nothing_left_running(tmp_path):
     assert job.seen >= 6 and job.survivors == [], job.survivors
     checkpoints = sorted(job.run_dir.glob("ckpt_*.pt"))
     assert checkpoints and torch.load(checkpoints[-1], weights_only=True)["iteration"] == 0  # --eval-freq 1000
+
+
+# ------------------------------------------------------------------ rank 0 busy (an evaluation) while the others wait
+# SIGSTOP to rank 0 stands for a long evaluation: rank 1 waits in the update's first exchange meanwhile.
+def wait_for_line(live, text: str, timeout: float) -> float:
+    deadline = time.time() + timeout
+    while text not in live.stderr():
+        assert time.time() < deadline, f"no {text!r} within {timeout:.0f}s\n{live.describe()}"
+        time.sleep(0.1)
+    return time.time()
+
+
+def test_a_pause_of_rank_0_within_the_rank_timeout_leaves_the_job_running(tmp_path):
+    def pause(live, ranks):
+        ranks[0].suspend()
+        time.sleep(8)  # > 0: rank 1 is left waiting; < --rank-timeout
+        ranks[0].resume()
+
+    job = live_job(tmp_path, RUN + ["--total-timesteps", "3000", "--rank-timeout", "20", "--exp-name", "pause"], pause)
+    assert job.result.returncode == 0, job.result.describe()
+    assert [int(m.group(1)) for m in ITER_LINE.finditer(job.result.stdout)][-1] == 15
+    assert torch.load(job.run_dir / "final_ckpt.pt", weights_only=True)["global_step"] == 3000
+
+
+def test_a_pause_of_rank_0_past_the_rank_timeout_ends_the_job_in_one_line(tmp_path):
+    waited = {}
+
+    def pause(live, ranks):
+        ranks[0].suspend()
+        start = time.time()
+        waited["s"] = wait_for_line(live, "error: rank 1: lost the other ranks", timeout=60) - start
+        ranks[0].resume()  # torchrun has asked it to stop: it finds rank 1 gone and ends too
+
+    job = live_job(tmp_path, LONG + ["--rank-timeout", "10", "--exp-name", "timeout"], pause)
+    assert 10 <= waited["s"] < 25, f"rank 1 waited {waited['s']:.0f}s with --rank-timeout 10"
+    assert job.result.returncode != 0
+    assert f'File "{PPO_PATH}"' not in job.result.stderr, job.result.stderr
+    errors = [line for line in job.result.stderr.splitlines() if line.startswith("error: rank 1:")]
+    assert len(errors) == 1 and "--rank-timeout" in errors[0], errors
+    assert job.survivors == [], job.survivors
+
+
+def test_a_rank_killed_while_rank_0_pauses_ends_the_job_within_the_rank_timeout(tmp_path):
+    def pause_then_kill(live, ranks):
+        ranks[0].suspend()
+        time.sleep(2)
+        ranks[0].kill()
+
+    job = live_job(tmp_path, LONG + ["--rank-timeout", "120", "--exp-name", "killed"], pause_then_kill)
+    assert job.result.returncode != 0 and job.seconds < 60, f"{job.seconds:.0f}s, --rank-timeout 120"
+    errors = [line for line in job.result.stderr.splitlines() if line.startswith("error:")]
+    assert errors and errors[0].startswith("error: rank 1: lost the other ranks of this torchrun job ("), errors
+    assert job.survivors == [], job.survivors

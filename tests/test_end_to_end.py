@@ -183,3 +183,25 @@ def test_no_capture_video_writes_none(request, fixture):
     assert not list(trained.run_dir.rglob("*.mp4"))
     assert not (trained.run_dir / "videos").exists()
     assert (trained.run_dir / "final_ckpt.pt").is_file()
+
+
+def test_resume_keeps_every_video_of_the_run_and_adds_its_own(tmp_path):
+    import hashlib
+
+    from conftest import TINY_TRAIN
+
+    def videos(run_dir):
+        return {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest() for p in run_dir.rglob("*.mp4")}
+
+    first = run_ppo(TINY_TRAIN + ["--num-envs", "1", "--total-timesteps", "50", "--capture-video",
+                                  "--save-train-video-freq", "1", "--exp-name", "v"], tmp_path)
+    assert first.returncode == 0, first.describe()
+    run_dir = tmp_path / "runs" / "v"
+    before = videos(run_dir)
+    # evaluations at iteration 1 and after the last; the one training iteration
+    assert sorted(before) == ["train_videos/0.mp4", "videos/0.mp4", "videos/1.mp4"], before
+    resumed = run_ppo(["--resume", "runs/v/final_ckpt.pt", "--total-timesteps", "100"], tmp_path)
+    assert resumed.returncode == 0, resumed.describe()
+    after = videos(run_dir)
+    assert {k: after.get(k) for k in before} == before, "a video of the first run was overwritten"
+    assert sorted(set(after) - set(before)) == ["train_videos/1.mp4", "videos/2.mp4"], after

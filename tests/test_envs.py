@@ -216,9 +216,11 @@ def test_a_worker_that_raises_is_named_and_the_pool_closes():
 @pytest.mark.parametrize("sig, message", [(signal.SIGKILL, "died with exit code -9"),
                                           (signal.SIGSTOP, "did not answer within 2s (--env-worker-timeout)")])
 def test_a_worker_that_dies_or_hangs_is_named_and_the_pool_closes(sig, message):
-    _, envs = make_pushcube(2, env_worker_timeout=2.0)
+    _, envs = make_pushcube(2)  # the default timeout while the workers build their envs: slow on a loaded machine
     processes = list(envs.processes)
     try:
+        envs.reset(seed=0)  # every worker has answered once: a reset takes milliseconds now
+        envs.timeout = 2.0
         os.kill(processes[1].pid, sig)
         start = time.time()
         with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 1 \(pid {processes[1].pid}\) {re.escape(message)}"):

@@ -9,13 +9,10 @@ import torch
 import ppo
 
 
-BOUNDS = (-torch.ones(2, dtype=torch.float64), torch.ones(2, dtype=torch.float64))
-
-
-def make_args(clip_vloss=False, ent_coef=0.0, vf_coef=0.5, clip_coef=0.2, bounds_loss_coef=0.0, mean_l2_coef=0.0):
+def make_args(clip_vloss=False, ent_coef=0.0, vf_coef=0.5, clip_coef=0.2, mean_l2_coef=0.0):
     args = ppo.Args()
     args.clip_coef, args.clip_vloss, args.ent_coef, args.vf_coef = clip_coef, clip_vloss, ent_coef, vf_coef
-    args.bounds_loss_coef, args.mean_l2_coef = bounds_loss_coef, mean_l2_coef
+    args.mean_l2_coef = mean_l2_coef
     return args
 
 
@@ -28,7 +25,7 @@ def call(ratios, advantages, newvalue, oldvalue, returns, entropy, args, oldlogp
     return ppo.ppo_loss(new, old, torch.tensor(advantages, dtype=torch.float64),
                         torch.tensor(newvalue, dtype=torch.float64).view(-1, 1),
                         torch.tensor(oldvalue, dtype=torch.float64), torch.tensor(returns, dtype=torch.float64),
-                        torch.tensor(entropy, dtype=torch.float64), mean, BOUNDS, args)
+                        torch.tensor(entropy, dtype=torch.float64), mean, args)
 
 
 def close(a, b):
@@ -72,7 +69,7 @@ def test_clipped_objective_has_no_gradient_where_it_is_clipped():
     new = torch.log(torch.tensor([1.5, 1.1], dtype=torch.float64)).requires_grad_()
     loss, _ = ppo.ppo_loss(new, old, torch.tensor([1.0, 1.0], dtype=torch.float64), torch.zeros(2, 1, dtype=torch.float64),
                            torch.zeros(2, dtype=torch.float64), torch.zeros(2, dtype=torch.float64),
-                           torch.zeros(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), BOUNDS, args)
+                           torch.zeros(2, dtype=torch.float64), torch.zeros(2, 2, dtype=torch.float64), args)
     loss.backward()
     # d/dlogp of mean(-A r) = -A r / 2 for the unclipped sample; 0 for the clipped one
     close(new.grad[0], 0.0)
@@ -128,30 +125,19 @@ def test_total_loss_combines_terms_with_their_coefficients():
     close(loss, -2.05 - 0.01 * 3.0 + 0.25 * 1.0625)
 
 
-def test_bounds_loss_is_the_mean_squared_excess_summed_over_dimensions():
-    # means (1.5, 0) and (1.1, -1.2) in [-1, 1]: excess (0.5, 0) and (0.1, -0.2): mean(0.25, 0.01 + 0.04) = 0.15
-    loss, s = call([1.0, 1.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0],
-                   make_args(bounds_loss_coef=2.0), mean=[[1.5, 0.0], [1.1, -1.2]])
-    close(s["bounds_loss"], 0.15)
-    close(loss, 2.0 * 0.15)  # the other terms are 0
-    _, s = call([1.0], [0.0], [0.0], [0.0], [0.0], [0.0], make_args(bounds_loss_coef=2.0), mean=[[0.9, -1.0]])
-    close(s["bounds_loss"], 0.0)
-
-
 def test_mean_l2_loss_is_the_squared_mean_summed_over_dimensions():
-    # means (0.5, 0) and (0.1, -0.2): mean(0.25, 0.01 + 0.04) = 0.15, inside the bounds or not
+    # means (0.5, 0) and (0.1, -0.2): mean(0.25, 0.01 + 0.04) = 0.15
     loss, s = call([1.0, 1.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0],
                    make_args(mean_l2_coef=0.1), mean=[[0.5, 0.0], [0.1, -0.2]])
     close(s["mean_l2_loss"], 0.15)
-    close(s["bounds_loss"], 0.0)
-    close(loss, 0.1 * 0.15)
-    # both penalties: means (2, 0) and (0, 0): bounds mean(1, 0) = 0.5, L2 mean(4, 0) = 2
+    close(loss, 0.1 * 0.15)  # the other terms are 0
+    # past the action bounds too: means (2, 0) and (0, 0): mean(4, 0) = 2
     loss, s = call([1.0, 1.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0], [0.0, 0.0],
-                   make_args(bounds_loss_coef=1.0, mean_l2_coef=0.1), mean=[[2.0, 0.0], [0.0, 0.0]])
-    close(loss, 1.0 * 0.5 + 0.1 * 2.0)
+                   make_args(mean_l2_coef=0.1), mean=[[2.0, 0.0], [0.0, 0.0]])
+    close(loss, 0.1 * 2.0)
 
 
-def agent_update(start=(3.0, 0.0), bounds_loss_coef=0.0, mean_l2_coef=0.0) -> tuple[torch.Tensor, torch.Tensor]:
+def agent_update(start=(3.0, 0.0), mean_l2_coef=0.0) -> tuple[torch.Tensor, torch.Tensor]:
     """The actor's mean for a 2-dim action in [-1, 1] starts at `start` for every observation; one update (4 epochs
     of 2 minibatches) on a batch whose advantages are all 0. Returns the mean before and after."""
     torch.manual_seed(0)
@@ -167,22 +153,19 @@ def agent_update(start=(3.0, 0.0), bounds_loss_coef=0.0, mean_l2_coef=0.0) -> tu
         _, logprob, _, value = agent.get_action_and_value(buf.obs.flatten(0, 1), buf.actions.flatten(0, 1))
     buf.logprobs.copy_(logprob.view(8, 4))
     buf.values.copy_(value.view(8, 4))
-    args = ppo.Args(num_minibatches=2, update_epochs=4, target_kl=None, bounds_loss_coef=bounds_loss_coef,
-                    mean_l2_coef=mean_l2_coef)
+    args = ppo.Args(num_minibatches=2, update_epochs=4, target_kl=None, mean_l2_coef=mean_l2_coef)
     optimizer = torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5)
     before = agent.actor_mean(buf.obs[0]).detach()
-    ppo.ppo_update(agent, optimizer, buf, torch.zeros(8, 4), buf.values.clone(), (-torch.ones(2), torch.ones(2)), args)
+    ppo.ppo_update(agent, optimizer, buf, torch.zeros(8, 4), buf.values.clone(), args)
     return before, agent.actor_mean(buf.obs[0]).detach()
 
 
-def test_bounds_loss_pulls_a_mean_past_a_bound_back_and_leaves_one_inside():
-    before, after = agent_update(bounds_loss_coef=1.0)
-    assert (before[:, 0] == 3.0).all()
-    assert (after[:, 0] < 3.0 - 0.1).all()  # 8 Adam steps of 1e-3 on each of the last layer's 257 parameters
-    assert (after[:, 1] == 0).all()  # inside the bounds: no gradient
-    # without the penalty, zero advantages move nothing: every sampled action clipped to 1 looked alike
+def test_without_the_penalty_zero_advantages_move_no_mean():
+    # a mean past a bound: every sampled action clipped to 1 looked alike, so only the penalty could pull it back
     before, after = agent_update()
-    assert torch.equal(before, after)
+    assert (before[:, 0] == 3.0).all() and torch.equal(before, after)
+    before, after = agent_update(mean_l2_coef=0.1)
+    assert (after[:, 0] < 3.0 - 0.1).all()  # 8 Adam steps of 1e-3 on each of the last layer's 257 parameters
 
 
 def test_mean_l2_loss_pulls_a_mean_inside_the_bounds_toward_0():
@@ -196,8 +179,8 @@ def test_stats_are_detached_scalars():
     args = make_args()
     new = torch.zeros(3, requires_grad=True)
     _, s = ppo.ppo_loss(new, torch.zeros(3), torch.ones(3), torch.zeros(3, 1, requires_grad=True), torch.zeros(3),
-                        torch.ones(3), torch.ones(3), torch.zeros(3, 2), (-torch.ones(2), torch.ones(2)), args)
-    assert set(s) >= {"policy_loss", "value_loss", "entropy", "bounds_loss", "mean_l2_loss",
+                        torch.ones(3), torch.ones(3), torch.zeros(3, 2), args)
+    assert set(s) >= {"policy_loss", "value_loss", "entropy", "mean_l2_loss",
                       "old_approx_kl", "approx_kl", "clipfrac"}
     for k, v in s.items():
         assert v.dim() == 0 and not v.requires_grad, k

@@ -19,6 +19,7 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import psutil
 import pytest
@@ -506,12 +507,55 @@ def test_resume_of_a_finished_run_with_the_same_total_fails_fast(tmp_path, run_a
     copy_run(run_a[1], tmp_path)
     rel = f"runs/{run_a[1].name}/final_ckpt.pt"
     result = run_ppo(["--resume", rel], tmp_path, timeout=120, python_flags=("-X", "importtime"))
-    assert_user_error(result, rel, "already completed 4 of 4 iterations", "--total-timesteps")
+    assert_user_error(result, rel, "already trained 400 of --total-timesteps 400 steps", "--total-timesteps")
     imported = {line.rsplit("|", 1)[1].strip() for line in result.stderr.splitlines()
                 if line.startswith("import time:") and "|" in line}
     assert "torch" in imported, "no -X importtime output: the fail-fast check below would be vacuous"
     assert not {m for m in imported if m.startswith(("mani_skill", "sapien"))}, "ManiSkill was loaded before failing"
     assert len(list((tmp_path / "runs" / run_a[1].name).glob("events.out.tfevents.*"))) == 1
+
+
+@pytest.fixture(scope="module", params=[4, 1], ids=["larger_batch", "smaller_batch"])
+def resized(request, tmp_path_factory, run_a):
+    """A copy of the finished A (4 iterations of 100 steps) resumed with --num-envs 4 (batches of 200) to 1000 steps,
+    or with --num-envs 1 (batches of 50) to 500 steps."""
+    num_envs = request.param
+    total = 1000 if num_envs == 4 else 500
+    cwd = tmp_path_factory.mktemp(f"resized_{num_envs}")
+    run_dir = copy_run(run_a[1], cwd)
+    before = {p.name: p.read_bytes() for p in run_dir.glob("ckpt_*.pt")}
+    result = run_ppo(["--resume", f"runs/{run_dir.name}/final_ckpt.pt", "--num-envs", num_envs,
+                      "--total-timesteps", total], cwd, timeout=240)
+    assert result.returncode == 0, result.describe()
+    return SimpleNamespace(result=result, run_dir=run_dir, before=before, batch=50 * num_envs, total=total)
+
+
+def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would(resized):
+    lines = [m.groups() for m in ITER_LINE.finditer(resized.result.stdout)]
+    steps = list(range(400 + resized.batch, resized.total + 1, resized.batch))
+    last = 4 + len(steps)
+    assert lines == [(str(i), str(last), str(s)) for i, s in zip(range(5, last + 1), steps)], resized.result.stdout
+    assert "Traceback" not in resized.result.stderr
+    final = torch.load(resized.run_dir / "final_ckpt.pt", weights_only=True)
+    assert final["global_step"] == resized.total and final["iteration"] == last
+    # --anneal-lr: what a fresh run of this total has at each iteration's first step
+    lr = read_scalars(resized.run_dir)["charts/learning_rate"][4:]
+    assert [s for s, _ in lr] == steps
+    assert [v for _, v in lr] == pytest.approx([3e-4 * (1 - (s - resized.batch) / resized.total) for s in steps])
+    for line in resized.result.stdout.splitlines():
+        if line.startswith("iter "):
+            eta = re.search(r"ETA (\d+)m(\d\d)s$", line)
+            assert eta and int(eta.group(1)) * 60 + int(eta.group(2)) < 60, line
+
+
+def test_resume_with_another_batch_size_writes_new_checkpoints_only(resized):
+    names = {p.name for p in resized.run_dir.glob("ckpt_*.pt")}
+    last = 4 + (resized.total - 400) // resized.batch
+    assert names == set(resized.before) | {f"ckpt_{i}.pt" for i in range(6, last + 1)}  # --eval-freq 1
+    for name, data in resized.before.items():
+        assert (resized.run_dir / name).read_bytes() == data, f"{name} was overwritten"
+    for i in range(6, last + 1):
+        assert torch.load(resized.run_dir / f"ckpt_{i}.pt", weights_only=True)["iteration"] == i - 1
 
 
 def test_resume_overrides_with_every_flag_given_even_at_its_default_value():
@@ -652,6 +696,26 @@ def test_hung_env_worker_exits_promptly_without_survivors(hung_worker):
     stopped, _, seconds = hung_worker
     assert 5 <= seconds < 40, f"{seconds:.0f}s from the worker's SIGSTOP to ppo.py's exit"
     assert_no_survivors(stopped)
+
+
+def test_an_eval_worker_that_dies_between_evaluations_stops_the_run_within_an_iteration(tmp_path):
+    """The eval envs in 2 workers of their own, idle until the next evaluation (--eval-freq 1000): the OOM killer's
+    SIGKILL to one is reported with the training workers' one line and last_ckpt.pt, not at the next evaluation."""
+    victim = {}
+
+    def kill_an_eval_worker(live: LiveRun):
+        live.wait_for("iter 2/", timeout=180)
+        workers = sorted(live.env_workers(), key=lambda p: p.create_time())
+        assert len(workers) == 4, workers  # 2 training, then 2 eval workers
+        victim["pid"], victim["time"] = workers[-1].pid, time.time()
+        workers[-1].kill()
+        return 2
+
+    stopped = stopped_run(tmp_path, LONG_ARGS + ["--num-eval-envs", "2"], kill_an_eval_worker)
+    assert_clean_stop(stopped, 1, f"CPU eval env worker 1 (pid {victim['pid']}) died with exit code -9")
+    assert stopped.exit_time - victim["time"] < 20, "more than an iteration (~1 s) and the checkpoint"
+    assert stopped.last_ckpt["iteration"] == stopped.completed >= 2
+    assert stopped.survivors == []
 
 
 # -------------------------------------------------------------------------------------------------- 6. unwritable

@@ -148,13 +148,42 @@ def test_no_save_trajectory_saves_none(annealed, tmp_path):
 
 
 # ------------------------------------------------------------------------------- 8. checkpoints of pickled objects
-def test_checkpoint_with_a_pickled_object_is_refused_without_advice_to_unpickle(annealed, tmp_path):
+def pickled_payloads():
+    """What torch's weights-only unpickler refuses, in its two wordings: a global of a module it blocks (os.system is
+    posix.system), and any other global it does not allow."""
+    import os
     from fractions import Fraction
 
+    return {"posix.system": os.system, "fractions.Fraction": Fraction(1, 3)}
+
+
+@pytest.mark.parametrize("name", list(pickled_payloads()))
+def test_checkpoint_with_a_pickled_object_is_refused_without_advice_to_unpickle(annealed, tmp_path, name):
     ckpt = torch.load(annealed[1] / "final_ckpt.pt", weights_only=True)
     path = tmp_path / "pickled.pt"
-    torch.save(dict(ckpt, note=Fraction(1, 3)), path)
+    torch.save(dict(ckpt, note=pickled_payloads()[name]), path)
     result = run_ppo(EVAL + ["--checkpoint", str(path)], tmp_path, timeout=120)
-    last = assert_user_error(result, str(path), "pickled Python object (fractions.Fraction)", "weights only")
-    assert "weights_only" not in result.stderr and "safe_globals" not in result.stderr, last
+    last = assert_user_error(result, str(path), f"holds pickled Python objects ({name})", "loads weights only")
+    assert result.stderr.strip() == last and len(last) < 300, result.describe()
+    for advice in ("weights_only", "safe_globals", "Re-running", "will likely succeed"):
+        assert advice not in result.stderr, last
     assert not (tmp_path / "test_videos").exists()
+
+
+def test_the_refusal_does_not_depend_on_torchs_wording(monkeypatch, capsys, tmp_path):
+    import pickle
+
+    import ppo
+
+    path = tmp_path / "pickled.pt"
+    torch.save(dict(agent={}, note=pickled_payloads()["posix.system"]), path)
+
+    def load(*args, **kwargs):  # a torch of other words: only the exception's type is the same
+        raise pickle.UnpicklingError("Ladeversuch abgelehnt. Mit weights_only=False erneut versuchen.")
+
+    monkeypatch.setattr(torch, "load", load)
+    with pytest.raises(SystemExit):
+        ppo.load_checkpoint(str(path))
+    err = capsys.readouterr().err
+    assert err.startswith(f"error: checkpoint {path} holds pickled Python objects (posix.system)"), err
+    assert "weights_only" not in err and "Ladeversuch" not in err
