@@ -8,9 +8,11 @@
 #   (d) resume: --resume of it for RESUME_S seconds, stopped by SIGINT again; checks it went on from the saved step
 # and writes a summary (GPU and driver, Vulkan device, SPS, steps and minutes to eval success_once >= 0.9, each step's
 # exit code) to stdout and to gpu_check_summary.txt in $OUT/gpu_check if OUT is set, else in runs/gpu_check_<time>.
-# Before the runs it stops with the reason when SAPIEN finds no Vulkan device, or, for GPU simulation, when SAPIEN's
-# PhysX GPU library is missing: SAPIEN downloads it on first use, which an offline machine cannot;
-# PHYSX_GPU_ZIP=linux-so.zip brings it (see the PhysX GPU section).
+# Before the runs it stops with the reason when SAPIEN finds no Vulkan device. Without SAPIEN's PhysX GPU library
+# (SAPIEN downloads it on first use, which an offline machine cannot; PHYSX_GPU_ZIP=linux-so.zip brings it, see the
+# PhysX GPU section), or without CUDA, it still runs all four steps, on CPU simulation with the networks and the
+# update on the GPU where torch sees one, and its summary says that GPU simulation was not checked.
+# The kit is installed only where PY cannot import mani_skill already (a machine set up with setup.sh: PY=.venv/bin/python).
 #   bash benchmarks/gpu_check.sh                      # on the GPU machine (PY=python3 by default)
 #   GPU_CHECK_STANDIN="--sim-backend cpu --num-envs 8 --num-eval-envs 2 --eval-freq 5" SMOKE_S=45 TRAIN_S=90 \
 #     RESUME_S=45 STOP_GRACE_S=45 PY=/tmp/kit-venv/bin/python bash benchmarks/gpu_check.sh   # on CPU simulation
@@ -35,10 +37,14 @@ die() { echo "error: $*" >&2; exit 1; }
 worst=$((SMOKE_S + TRAIN_S + EVAL_S + RESUME_S + 4 * STOP_GRACE_S))
 [ "$worst" -le "$TOTAL_S" ] || die "the budgets add up to $worst s (STOP_GRACE_S after each), over TOTAL_S=$TOTAL_S"
 command -v timeout >/dev/null || die "timeout (coreutils) not found: it stops each run at its budget"
-"$PY" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null \
-  || die "the kit's wheels are for CPython 3.12: '$PY' is not a working Python 3.12 (set PY=...)"
 "$PY" -c 'import torch' 2>/dev/null || die "'$PY' cannot import torch: the check needs the GPU machine's PyTorch"
-compgen -G "$KIT/*.whl" >/dev/null || die "no $KIT/*.whl: build it with 'bash benchmarks/gpu_kit.sh', bring it"
+need_kit=1
+"$PY" -c 'import mani_skill, sapien' 2>/dev/null && need_kit=0
+if [ $need_kit = 1 ]; then
+  "$PY" -c 'import sys; assert sys.version_info[:2] == (3, 12)' 2>/dev/null \
+    || die "the kit's wheels are for CPython 3.12: '$PY' is not a working Python 3.12 (set PY=...)"
+  compgen -G "$KIT/*.whl" >/dev/null || die "no $KIT/*.whl: build it with 'bash benchmarks/gpu_kit.sh', bring it"
+fi
 
 stamp=gpu_check_$(date +%Y%m%d_%H%M%S)
 report=${OUT:+$OUT/gpu_check}
@@ -60,11 +66,15 @@ fi
 torch_line='import torch as t; print(f"{t.__version__} (CUDA {t.version.cuda}), available: {t.cuda.is_available()}")'
 say "torch: $("$PY" -c "$torch_line")"
 
-echo "[check] installing the kit into $site"
-"$PY" -m pip install -q --no-index --no-deps --target "$site" "$KIT"/*.whl > "$report/kit_install.log" 2>&1 \
-  || die "pip could not install $KIT into $site (see $report/kit_install.log)"
-export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
-say "kit: $(ls "$KIT"/*.whl | wc -l) wheels, $(du -sh "$KIT" | cut -f1), installed by pip --no-index --no-deps --target"
+if [ $need_kit = 1 ]; then
+  echo "[check] installing the kit into $site"
+  "$PY" -m pip install -q --no-index --no-deps --target "$site" "$KIT"/*.whl > "$report/kit_install.log" 2>&1 \
+    || die "pip could not install $KIT into $site (see $report/kit_install.log)"
+  export PYTHONPATH="$site${PYTHONPATH:+:$PYTHONPATH}"
+  say "kit: $(ls "$KIT"/*.whl | wc -l) wheels, $(du -sh "$KIT" | cut -f1), installed by pip --no-index --no-deps --target"
+else
+  say "kit: not needed ($PY imports mani_skill $("$PY" -c 'import mani_skill; print(mani_skill.__version__)'))"
+fi
 
 # --------------------------------------------------------------------------------------------------------- Vulkan
 vulkan_probe() {  # prints SAPIEN's device summary and the device it picks; fails with SAPIEN's reason
@@ -115,11 +125,9 @@ echo "$probe" | sed 's/^/  /' | tee -a "$summary"
 # GPU simulation needs SAPIEN's PhysX GPU library, which SAPIEN downloads on first use (sapien/physx/__init__.py) into
 # ~/.sapien/physx/<its PhysX version>/: an offline machine must be given it (PHYSX_GPU_ZIP, that release's linux-so.zip)
 cuda=$("$PY" -c 'import torch; print(int(torch.cuda.is_available()))')
-cpu_why=""
-[[ " $STANDIN " != *" --sim-backend cpu "* && " $STANDIN " != *" --sim-backend=cpu "* ]] || cpu_why=GPU_CHECK_STANDIN
-[ "$cuda" = 1 ] || cpu_why="torch sees no CUDA"
-if [ -n "$cpu_why" ]; then
-  say "PhysX GPU: not needed ($cpu_why: CPU simulation)"
+no_gpu_sim=""  # why GPU simulation is not checked, where it is not
+if [[ " $STANDIN " = *" --sim-backend cpu "* || " $STANDIN " = *" --sim-backend=cpu "* ]]; then
+  say "PhysX GPU: not needed (GPU_CHECK_STANDIN: CPU simulation)"
 else
   physx_dir=$("$PY" -c 'import pathlib, sapien.physx as p; print(pathlib.Path.home() / ".sapien/physx" / p.version())')
   physx_lib=$physx_dir/libPhysXGpu_64.so
@@ -128,23 +136,34 @@ else
       || die "cannot unzip PHYSX_GPU_ZIP=$PHYSX_GPU_ZIP into $physx_dir"
   fi
   if [ ! -f "$physx_lib" ]; then
-    say "PhysX GPU: no $physx_lib; stopping before any run. SAPIEN downloads it from GitHub on the first GPU" \
-      "simulation, which this offline machine cannot: bring the linux-so.zip of release ${physx_dir##*/} of SAPIEN's" \
+    no_gpu_sim="no PhysX GPU library $physx_lib"
+    say "PhysX GPU: no $physx_lib. SAPIEN downloads it from GitHub on the first GPU simulation, which an offline" \
+      "machine cannot: to check GPU simulation, bring the linux-so.zip of release ${physx_dir##*/} of SAPIEN's" \
       "physx-precompiled builds (its URL is in sapien/physx/__init__.py) and rerun with PHYSX_GPU_ZIP=/path/to/it"
-    exit 1
-  fi
-  # enable_gpu() loads the driver as "libcuda.so", a name that containers often lack (only libcuda.so.1)
-  if ! ldconfig -p 2>/dev/null | awk '$1 == "libcuda.so" {found = 1} END {exit !found}'; then
-    cuda1=$(ldconfig -p 2>/dev/null | awk '$1 == "libcuda.so.1" {print $NF; exit}' || true)
-    if [ -n "$cuda1" ]; then
-      mkdir -p "$site/lib" && ln -sf "$cuda1" "$site/lib/libcuda.so"
-      export LD_LIBRARY_PATH="$site/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
-      say "PhysX GPU: no libcuda.so, only $cuda1: linked it as $site/lib/libcuda.so (LD_LIBRARY_PATH)"
+  elif [ "$cuda" != 1 ]; then
+    no_gpu_sim="torch sees no CUDA"
+  else
+    # enable_gpu() loads the driver as "libcuda.so", a name that containers often lack (only libcuda.so.1)
+    if ! ldconfig -p 2>/dev/null | awk '$1 == "libcuda.so" {found = 1} END {exit !found}'; then
+      cuda1=$(ldconfig -p 2>/dev/null | awk '$1 == "libcuda.so.1" {print $NF; exit}' || true)
+      if [ -n "$cuda1" ]; then
+        mkdir -p "$site/lib" && ln -sf "$cuda1" "$site/lib/libcuda.so"
+        export LD_LIBRARY_PATH="$site/lib${LD_LIBRARY_PATH:+:$LD_LIBRARY_PATH}"
+        say "PhysX GPU: no libcuda.so, only $cuda1: linked it as $site/lib/libcuda.so (LD_LIBRARY_PATH)"
+      fi
     fi
+    enabled=$("$PY" -c 'import sapien.physx as p; p.enable_gpu(); print(p.is_gpu_enabled())' 2>&1 | tail -n 1) || true
+    [ "$enabled" = True ] || { say "PhysX GPU: $physx_lib does not load: $enabled"; exit 1; }
+    say "PhysX GPU: $physx_lib (enable_gpu: ok)"
   fi
-  enabled=$("$PY" -c 'import sapien.physx as p; p.enable_gpu(); print(p.is_gpu_enabled())' 2>&1 | tail -n 1) || true
-  [ "$enabled" = True ] || { say "PhysX GPU: $physx_lib does not load: $enabled"; exit 1; }
-  say "PhysX GPU: $physx_lib (enable_gpu: ok)"
+fi
+if [ -n "$no_gpu_sim" ]; then
+  # the four steps on CPU simulation instead, sized by the CPU preset's rule (8 envs a core, at most 64), with the
+  # networks and the update on the GPU where torch sees one; GPU_CHECK_STANDIN, later on the line, still wins
+  cpu_envs=$(( $(nproc) * 8 > 64 ? 64 : $(nproc) * 8 ))
+  STANDIN="--sim-backend cpu --num-envs $cpu_envs $STANDIN"
+  say "GPU simulation: NOT checked ($no_gpu_sim); the runs use CPU simulation ($cpu_envs envs) with the networks" \
+    "and the update on $([ "$cuda" = 1 ] && echo "the GPU (cuda:0)" || echo "the CPU (torch sees no CUDA)")"
 fi
 
 # ------------------------------------------------------------------------------------------------------------ runs
@@ -213,5 +232,6 @@ for dir in "runs/${stamp}_smoke" "$run"; do  # the curves and the evaluation, so
   mkdir -p "$report/tb/${dir##*/}"
   cp "$dir"/events.out.tfevents.* "$dir"/*.eval.json "$report/tb/${dir##*/}/" 2>/dev/null || true
 done
-say "result: $([ $ok = 1 ] && echo PASS || echo FAIL); logs and this summary in $report; runs in runs/${stamp}_*"
+say "result: $([ $ok = 1 ] && echo PASS || echo FAIL)${no_gpu_sim:+ (GPU simulation NOT checked: $no_gpu_sim)};" \
+  "logs and this summary in $report; runs in runs/${stamp}_*"
 [ $ok = 1 ]
