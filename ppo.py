@@ -62,20 +62,15 @@ class Args:
     evaluate: bool = False
     """only evaluate the policy of --checkpoint, print the metrics and write them as JSON beside it"""
     save_trajectory: bool = True
-    """with --evaluate, save the evaluation episodes as a ManiSkill trajectory (trajectory.h5 + .json) in test_videos/
-    beside the checkpoint, as demonstrations"""
+    """with --evaluate, save its episodes as demonstrations: a ManiSkill trajectory in test_videos/ beside it"""
     checkpoint: Optional[str] = None
-    """path to a checkpoint (.pt) whose weights start training or evaluation (a new run: fresh step counts, fresh
-    optimizer at --learning-rate)"""
+    """a checkpoint (.pt) whose weights start --evaluate or a new run (fresh step count and optimizer)"""
     resume: Optional[str] = None
-    """continue the run of this checkpoint: its run directory, args, step, optimizer, LR schedule and RNG states;
-    flags given now override its args (e.g. a larger --total-timesteps, or a new --learning-rate)"""
+    """continue the run of this checkpoint (its directory, args, step, optimizer, RNG states); flags given override"""
     env_worker_timeout: float = 300.0
-    """seconds a CPU env worker process may take to answer (a reset, a step, a whole rollout of --num-steps steps)
-    before it counts as hung"""
+    """seconds a CPU env worker may take to answer (a reset, a whole rollout, an evaluation) before it counts as hung"""
     rank_timeout: float = 1800.0
-    """torchrun: seconds a rank waits for the others in one exchange (while rank 0 evaluates and writes checkpoints,
-    the others wait in the next) before the job ends"""
+    """torchrun: seconds a rank waits for the others (while rank 0 evaluates, say) before the job ends"""
 
     env_id: str = "PickCube-v1"
     """the ManiSkill task id"""
@@ -124,9 +119,8 @@ class Args:
     ent_coef: float = 0.0
     """coefficient of the entropy bonus"""
     mean_l2_coef: Optional[float] = None
-    """coefficient of a penalty on the policy's squared mean (summed over the action's dimensions), pulling actions
-    toward 0, i.e. "hold still" under a delta controller: joints the reward cannot see stop drifting (default: 0 on
-    GPU, 0.01 on CPU)"""
+    """coefficient of a penalty on the policy's squared mean, pulling actions toward "hold still" under a delta
+    controller, so that joints the reward cannot see stop drifting (default: 0 on GPU, 0.01 on CPU)"""
     vf_coef: float = 0.5
     """coefficient of the value loss"""
     max_grad_norm: float = 0.5
@@ -274,9 +268,8 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
 # ----------------------------------------------------------------------------------------------------------------- GAE
 def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda,
                 finite_horizon_gae=False):
-    """Advantages and returns, (num_steps, num_envs). dones[t] = 1 when obs[t] begins a new episode; final_values[t] is
-    the bootstrap value of an episode that ended at step t (0 otherwise); next_value/next_done describe the step
-    after."""
+    """Advantages and returns, (num_steps, num_envs). dones[t] = 1: obs[t] begins a new episode; final_values[t]: the
+    bootstrap value of an episode that ended at step t, else 0; next_value/next_done: the step after."""
     num_steps = rewards.shape[0]
     advantages = torch.zeros_like(rewards)
     lastgaelam = torch.zeros_like(next_value)
@@ -384,9 +377,7 @@ def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[s
             action = agent.get_action(obs.to(device), deterministic=True)
         obs, _, _, _, infos = eval_envs.step(torch.clamp(action, *bounds))
         stats.add(infos)
-    means = stats.means()
-    means["num_episodes"] = int(stats.count)
-    return means
+    return dict(stats.means(), num_episodes=int(stats.count))
 
 
 # ------------------------------------------------------------------------------------------------------------ Training
@@ -417,7 +408,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
         RANKS.print(f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
                     f"{envs.num_envs} of its {args.num_envs} envs each")
     RANKS.start_alike(agent)
-    RANKS.seed_apart()  # each rank's own action noise
 
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
     buf = Rollout.empty(args.num_steps, envs.num_envs, obs_shape, act_shape, device)
@@ -458,7 +448,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
     with Logger(run_dir, global_step + 1 if args.resume else None, RANKS.main) as logger, StopSignals() as stop:
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-        logger.text("hyperparameters", "|param|value|\n|-|-|\n" + table)
+        logger.write("add_text", "hyperparameters", "|param|value|\n|-|-|\n" + table)
         try:
             first_iteration = completed + 1
             for iteration in range(first_iteration, args.num_iterations + 1):
@@ -500,20 +490,20 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                                             update_time=update_time), global_step)
                 eta = elapsed / (iteration - first_iteration + 1) * (args.num_iterations - iteration)
                 RANKS.print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-                            f"eval success_once {eval_success:.2f} | ETA {format_duration(eta)}")
+                            f"eval success_once {eval_success:.2f} | ETA {datetime.timedelta(seconds=int(eta))}")
                 if signum is not None:
                     stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
         except EnvWorkerError as e:
             stop_with_checkpoint(str(e), 1)
         evaluate_and_checkpoint("final_ckpt.pt")
-    RANKS.print(f"done: {global_step} steps in {format_duration(time.time() - start_time)}, eval success_once "
-                f"{eval_success:.2f}" + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
+    took = datetime.timedelta(seconds=int(time.time() - start_time))
+    RANKS.print(f"done: {global_step} steps in {took}, eval success_once {eval_success:.2f}"
+                + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
 
 
 # ---------------------------------------------------------------------------------------------------------------- main
 def main(argv: Optional[list[str]] = None):
     import tyro
-
     argv = sys.argv[1:] if argv is None else argv
     args = tyro.cli(Args, args=argv)
     # ManiSkill's trajectory writer imports GitPython, which refuses to import on a machine without a git executable
@@ -582,12 +572,10 @@ def main(argv: Optional[list[str]] = None):
     except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
         print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
         sys.exit(128 + signal.SIGINT)
-    except EnvWorkerError as e:
+    except (EnvWorkerError, RankError) as e:  # another rank's own error, or torchrun's report, names that rank
         fail(str(e), every_rank=True)
     except WriteError as e:
         fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
-    except RankError as e:  # another rank died or hung: its own error, or torchrun's report, names it
-        fail(str(e), every_rank=True)
     finally:
         for e in (envs, eval_envs):
             if e is not None:
@@ -633,8 +621,7 @@ def fail(message: str, every_rank: bool = False):
 
 
 def cpu_default_num_envs(num_eval_envs: int) -> int:
-    """8 envs per core (one worker process per core steps its 8 in turn), leaving room in memory for the eval envs and
-    the trainer."""
+    """8 envs per core (a worker per core steps its 8 in turn), leaving memory for the eval envs and the trainer."""
     cores = len(os.sched_getaffinity(0))
     memory_gb = os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES") / 2**30
     by_memory = int(0.6 * memory_gb / CPU_ENV_MEMORY_GB) - num_eval_envs
@@ -660,19 +647,18 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     if backend == "cpu" and args.capture_video and "capture_video" not in given:
         args.capture_video = False  # lavapipe renders ~0.1 s a frame: eval videos would take most of a CPU run
         preset.append("capture_video=False")
-    for name in ("num_envs", "num_eval_envs", "env_workers", "num_steps", "num_eval_steps", "num_minibatches",
-                 "update_epochs", "eval_freq"):
-        value = getattr(args, name)
-        if value is not None and value < 1:  # env_workers may stay None: one per core
-            fail(f"--{name.replace('_', '-')} must be at least 1, got {value}")
+    counts = ("num_envs", "num_eval_envs", "env_workers", "num_steps", "num_eval_steps", "num_minibatches",
+              "update_epochs", "eval_freq")  # env_workers may stay None: one per core
+    checks = [(counts, lambda v: v is None or v >= 1, "at least 1"),
+              (("env_worker_timeout", "rank_timeout"), lambda v: v > 0, "a positive number of seconds"),
+              (("mean_l2_coef",), lambda v: v >= 0, "0 (off) or positive")]  # a negative penalty rewards the drift
+    for names, ok, what in checks:
+        for name in names:
+            if not ok(getattr(args, name)):
+                fail(f"--{name.replace('_', '-')} must be {what}, got {getattr(args, name)}")
     # Adam's first step is lr / (1 - beta1)
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
-    for name in ("env_worker_timeout", "rank_timeout"):
-        if not getattr(args, name) > 0:
-            fail(f"--{name.replace('_', '-')} must be a positive number of seconds, got {getattr(args, name)}")
-    if not args.mean_l2_coef >= 0:  # a negative penalty would reward what it is meant to stop
-        fail(f"--mean-l2-coef must be 0 (off) or positive, got {args.mean_l2_coef}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
     if backend == "gpu":
@@ -736,7 +722,6 @@ def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
 
 def check_env_id(env_id: str):
     import mani_skill.envs  # noqa: F401  (registers the tasks with gymnasium)
-
     if env_id not in gym.registry:
         close = difflib.get_close_matches(env_id, [k for k in gym.registry if "-v" in k], n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see mani_skill.envs for the registered tasks"
@@ -746,7 +731,6 @@ def check_env_id(env_id: str):
 def check_vulkan():
     """ManiSkill builds render materials even for state observations, so it needs a Vulkan device SAPIEN accepts."""
     import sapien
-
     try:
         sapien.render.RenderSystem()
     except RuntimeError as e:
@@ -767,8 +751,7 @@ def check_writable(run_dir: Path):
 
 
 def run_directory(args: Args) -> Path:
-    """The resumed run's directory, or a new one: runs/{exp_name}, or a generated name. A new run never writes into
-    an earlier run's directory."""
+    """The resumed run's directory, or a new one (runs/{exp_name} or a generated name) that holds no earlier run."""
     if args.resume:
         return Path(args.resume).parent
     started = RANKS.from_main(int(time.time()))  # under torchrun, rank 0's clock names the run for every rank
@@ -791,12 +774,10 @@ def warn_short_eval(args: Args, eval_envs):
 
 # -------------------------------------------------------------------------------------------------------- Environments
 def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, record: Optional[dict] = None):
-    """Training or evaluation envs, of one of two kinds with the same methods (reset, rollout, evaluate, close):
-    GPU simulation or a single CPU env in this process (LocalEnvs), or several CPU envs in worker processes, at most
-    one per core (EnvWorkerPool). `record`: what RecordEpisode saves (output_dir, save_video, save_trajectory)."""
+    """Training or evaluation envs, with one set of methods (reset, rollout, evaluate, check_workers, close): in this
+    process (LocalEnvs: GPU simulation, or one CPU env) or in CPU env worker processes (EnvWorkerPool)."""
     from mani_skill.utils.gym_utils import find_max_episode_steps_value
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
     try:
         if backend == "gpu" or num_envs == 1:
             env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
@@ -858,7 +839,6 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Option
     import mani_skill.envs  # noqa: F401  (env worker processes register the tasks too)
     from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
     from mani_skill.utils.wrappers.record import RecordEpisode
-
     env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
     if isinstance(env.action_space, gym.spaces.Dict):
         env = FlattenActionSpaceWrapper(env)
@@ -870,7 +850,6 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Option
 def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
     """One ManiSkill CPU env (CPU simulation runs one env per ManiSkill instance), with numpy in and out."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
-
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
 
@@ -892,10 +871,8 @@ def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 class LocalEnvs:
-    """Envs stepped in this process, seen as ManiSkillVectorEnv has them (torch in and out; at an episode's end
-    `final_observation`, `final_info["episode"]` and the `_final_info` mask): ManiSkill's GPU envs or one CPU env in the
-    trainer, or a CPU env worker's share of the CPU envs (CPUEnvs). `rollout` and `evaluate` run the algorithm's own
-    loops over them."""
+    """Envs stepped in this process as ManiSkillVectorEnv has them (torch in and out; `final_observation`, `final_info`
+    and `_final_info` at an episode's end): GPU envs, one CPU env, or a CPU env worker's share (CPUEnvs)."""
 
     def __init__(self, envs, max_episode_steps: Optional[int], device):
         self.envs, self.max_episode_steps, self.device = envs, max_episode_steps, device
@@ -961,10 +938,8 @@ class EnvWorkerError(RuntimeError):
 
 
 class EnvWorkerPool:
-    """CPU envs in worker processes, one per core. Each worker owns an equal share of the envs (LocalEnvs over CPUEnvs)
-    and runs the rollouts and evaluations over them itself, with a copy of the policy sent each time: nothing crosses
-    the pipes per step. A worker that dies, hangs past `timeout` seconds for one answer or raises becomes one
-    EnvWorkerError naming it."""
+    """CPU envs in worker processes, one per core, each running the rollouts and evaluations of its share with the
+    policy sent each time (nothing crosses the pipes per step); a worker that dies, hangs or raises: EnvWorkerError."""
 
     def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float, name: str = "CPU env worker"):
         start_fork_server()
@@ -1084,9 +1059,8 @@ class EnvWorkerPool:
 
 
 def env_worker(pipe, env_fns: list, torch_seed: int):
-    """A CPU env worker's main loop: builds its envs, sends their spaces, then answers the trainer's commands
-    ("reset", "rollout", "evaluate", "raw_step") with ("ok", numpy arrays) until "close"; on an exception it answers
-    ("error", what was raised) and exits."""
+    """A CPU env worker: builds its envs, sends their spaces, then answers each command with ("ok", numpy arrays)
+    until "close"; on an exception it answers ("error", what was raised) and exits."""
     for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops the workers
         signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)  # the other workers have the other cores
@@ -1095,7 +1069,6 @@ def env_worker(pipe, env_fns: list, torch_seed: int):
     envs = None
     try:
         from mani_skill.utils.gym_utils import find_max_episode_steps_value
-
         batch = CPUEnvs(env_fns)
         envs = LocalEnvs(batch, find_max_episode_steps_value(batch.envs.envs[0]), torch.device("cpu"))
         agent = Agent(envs)  # the copy of the policy, made once: making it draws from the RNG
@@ -1121,9 +1094,7 @@ def answer(envs: LocalEnvs, agent, command: str, data):
     agent.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
     if command == "evaluate":
         return envs.evaluate(agent, *data)
-    if command != "rollout":
-        raise ValueError(f"unknown command {command!r}")
-    next_obs, next_done, args, seed = data
+    next_obs, next_done, args, seed = data  # "rollout", the one command left
     torch.manual_seed(seed)  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
     buf = Rollout.empty(args.num_steps, envs.num_envs, envs.single_observation_space.shape,
                         envs.single_action_space.shape, envs.device)
@@ -1143,7 +1114,6 @@ def start_fork_server():
     again), and it and the resource tracker with SIGINT and SIGTERM ignored: the trainer stops them and the workers."""
     import multiprocessing.forkserver
     import multiprocessing.resource_tracker
-
     multiprocessing.set_forkserver_preload(["__main__", "mani_skill.envs"])
     previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in STOP_SIGNALS}
     try:
@@ -1181,8 +1151,7 @@ def write_error(path: Path, error: OSError) -> WriteError:
 
 
 def write_atomically(path: Path, data: bytes):
-    """Writes a temporary file, syncs it and renames it, so that a crash never leaves a truncated file under the real
-    name; a failed write removes the temporary file and raises WriteError."""
+    """A synced temporary file renamed to `path`, so that a crash never leaves it truncated; a failure: WriteError."""
     tmp = path.with_name(path.name + ".tmp")
     try:
         with open(tmp, "wb") as f:
@@ -1214,12 +1183,12 @@ def load_checkpoint(path: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
-        # the weights-only unpickler refused something: torch's words advise loading it unsafely, so name it ourselves
-        objects = pickled_objects(path) if isinstance(e, pickle.UnpicklingError) else []
+        refused = isinstance(e, pickle.UnpicklingError)  # by weights_only, in words that advise loading it unsafely
+        objects = pickled_objects(path) if refused else []
         if objects:
             fail(f"checkpoint {path} holds pickled Python objects ({', '.join(objects[:3])}), not only tensors; "
                  "ppo.py loads weights only, as unpickling such a file can run any code: use a ppo.py checkpoint")
-        detail = "" if isinstance(e, pickle.UnpicklingError) else f": {str(e).split('. ')[0].splitlines()[0]}"
+        detail = "" if refused else ": " + (str(e).splitlines() or [""])[0].split(". ")[0]
         fail(f"checkpoint {path} cannot be read ({type(e).__name__}{detail}); it is truncated, corrupted or not a "
              "ppo.py checkpoint")
     if not isinstance(ckpt, dict):
@@ -1228,17 +1197,12 @@ def load_checkpoint(path: str) -> dict:
 
 
 def pickled_objects(path: str) -> list[str]:
-    """The Python objects, other than torch's own and OrderedDict, that the pickle in a torch.save file imports."""
-    with zipfile.ZipFile(path) if zipfile.is_zipfile(path) else contextlib.nullcontext() as archive:
-        data = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl"))) if archive else b""
-    names, strings = [], []
-    with contextlib.suppress(Exception):  # a stream cut short: what came before the cut
-        for opcode, arg, _ in pickletools.genops(data):
-            if opcode.name in ("GLOBAL", "STACK_GLOBAL"):  # "module name", or the two strings pushed before it
-                names.append(arg.replace(" ", ".") if opcode.name == "GLOBAL" else ".".join(strings[-2:]))
-            elif isinstance(arg, str):
-                strings.append(arg)
-    return [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch" and n != "collections.OrderedDict"]
+    """The Python objects (module.name), other than torch's own, that the pickle of a torch.save file imports."""
+    with contextlib.suppress(Exception), zipfile.ZipFile(path) as archive:  # none if not torch's format or cut short
+        pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+        names = [arg.replace(" ", ".") for op, arg, _ in pickletools.genops(pickled) if op.name == "GLOBAL"]
+        return [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch" and n != "collections.OrderedDict"]
+    return []
 
 
 def load_agent(agent, ckpt: dict, path: str, envs):
@@ -1266,8 +1230,7 @@ def eval_output_dir(args: Args) -> Path:
 
 
 def eval_recording(args: Args, run_dir: Optional[Path]) -> Optional[dict]:
-    """What RecordEpisode saves of the evaluation: videos (--capture-video) into the run's videos/ in training; with
-    --evaluate, videos and trajectories (--save-trajectory) into test_videos/ beside the checkpoint."""
+    """What RecordEpisode saves of the evaluation: into the run's videos/, or test_videos/ (+ trajectories)"""
     trajectory = args.evaluate and args.save_trajectory
     if not (args.capture_video or trajectory):
         return None
@@ -1276,10 +1239,8 @@ def eval_recording(args: Args, run_dir: Optional[Path]) -> Optional[dict]:
 
 
 def merge_env_trajectories(out: Path):
-    """On CPU each eval env records its own trajectory into out/env{i}: merge them into out/trajectory.h5 (+ .json)
-    with ManiSkill's own tool, then drop the parts."""
+    """On CPU each eval env records its trajectory into out/env{i}: ManiSkill's tool merges them into out/."""
     from mani_skill.trajectory.merge_trajectory import merge_trajectories
-
     parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
     if not parts:
         return
@@ -1292,13 +1253,11 @@ def merge_env_trajectories(out: Path):
 
 
 class Logger:
-    """TensorBoard scalars in the run directory (wandb syncs them with --track). A write that fails becomes a
-    WriteError naming the event file; TensorBoard writes in a thread of its own and raises its failure at the next
-    call."""
+    """TensorBoard scalars in the run directory (wandb syncs them with --track). A failed write, which TensorBoard's
+    thread raises at the next call, becomes a WriteError naming the event file."""
 
     def __init__(self, run_dir: Path, purge_step: Optional[int], active: bool = True):
         from torch.utils.tensorboard import SummaryWriter
-
         self.run_dir, self.writer = run_dir, None
         threading.excepthook = quiet_write_errors
         if active:  # under torchrun, on the main rank only
@@ -1313,21 +1272,17 @@ class Logger:
             files = sorted(self.run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
             raise write_error(files[-1] if files else self.run_dir, e) from None
 
-    def scalars(self, prefix: str, values: dict, step: int):
-        with self.errors():
-            for k, v in values.items():
-                if self.writer:
-                    self.writer.add_scalar(f"{prefix}/{k}", v, step)
-
-    def text(self, tag: str, text: str):
+    def write(self, method: str, *args):  # SummaryWriter's add_scalar, add_text or close, on the main rank
         with self.errors():
             if self.writer:
-                self.writer.add_text(tag, text)
+                getattr(self.writer, method)(*args)
+
+    def scalars(self, prefix: str, values: dict, step: int):
+        for k, v in values.items():
+            self.write("add_scalar", f"{prefix}/{k}", v, step)
 
     def close(self):
-        with self.errors():
-            if self.writer:
-                self.writer.close()
+        self.write("close")
 
     def __enter__(self):
         return self
@@ -1347,18 +1302,10 @@ def quiet_write_errors(hook_args):
         threading.__excepthook__(hook_args)
 
 
-def format_duration(seconds: float) -> str:
-    seconds = int(seconds)
-    if seconds >= 3600:
-        return f"{seconds // 3600}h{seconds % 3600 // 60:02d}m"
-    return f"{seconds // 60}m{seconds % 60:02d}s"
-
-
 # ---------------------------------------------------------------------------------------------- Several ranks: torchrun
 class Ranks:
-    """This process's place in a torchrun job (RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE), or in a job of one
-    process, where every collective below is the value itself: no process group, no cost. Rank 0 is the main rank:
-    it alone logs, prints, evaluates and writes checkpoints."""
+    """This process's place in a torchrun job (RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE), or in a job of one,
+    where every collective is the value itself. Rank 0, the main rank, alone logs, prints, evaluates and saves."""
 
     def __init__(self, environ=os.environ):
         self.rank, self.world = int(environ.get("RANK", 0)), int(environ.get("WORLD_SIZE", 1))
@@ -1403,25 +1350,21 @@ class Ranks:
 
     def from_main(self, value):
         """The main rank's `value` (any picklable object), on every rank."""
-        if self.world == 1:
-            return value
         box = [value]
-        with self.reaching_the_others():
-            torch.distributed.broadcast_object_list(box, 0)
+        if self.world > 1:
+            with self.reaching_the_others():
+                torch.distributed.broadcast_object_list(box, 0)
         return box[0]
 
     def start_alike(self, agent):
-        """Gives every rank the main rank's parameters, so that the averaged gradients keep them identical."""
+        """Gives every rank the main rank's parameters (the averaged gradients keep them identical), then its own
+        action noise and env resets, deterministically for a seed and world size."""
         if self.world > 1:
             params = list(agent.parameters())
             flat = torch.nn.utils.parameters_to_vector(params).detach()
             with self.reaching_the_others():
                 torch.distributed.broadcast(flat, 0)
             torch.nn.utils.vector_to_parameters(flat, params)
-
-    def seed_apart(self):
-        """Gives each rank its own action noise and env resets, deterministically for a seed and world size."""
-        if self.world > 1:
             torch.manual_seed(int(torch.randint(2**62, ())) + self.rank)
 
     def mean(self, x: torch.Tensor) -> torch.Tensor:

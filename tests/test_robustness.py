@@ -544,8 +544,7 @@ def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would
     assert [v for _, v in lr] == pytest.approx([3e-4 * (1 - (s - resized.batch) / resized.total) for s in steps])
     for line in resized.result.stdout.splitlines():
         if line.startswith("iter "):
-            eta = re.search(r"ETA (\d+)m(\d\d)s$", line)
-            assert eta and int(eta.group(1)) * 60 + int(eta.group(2)) < 60, line
+            assert re.search(r"ETA 0:00:\d\d$", line), line  # a minute at most: a few iterations of seconds
 
 
 def test_resume_with_another_batch_size_writes_new_checkpoints_only(resized):

@@ -185,5 +185,6 @@ def test_the_refusal_does_not_depend_on_torchs_wording(monkeypatch, capsys, tmp_
     with pytest.raises(SystemExit):
         ppo.load_checkpoint(str(path))
     err = capsys.readouterr().err
-    assert err.startswith(f"error: checkpoint {path} holds pickled Python objects (posix.system)"), err
-    assert "weights_only" not in err and "Ladeversuch" not in err
+    assert err.startswith(f"error: checkpoint {path} holds pickled Python objects (posix.system), not only tensors; "
+                          "ppo.py loads weights only"), err
+    assert len(err.splitlines()) == 1 and "weights_only" not in err and "Ladeversuch" not in err
