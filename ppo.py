@@ -92,8 +92,9 @@ class Args:
     """same for the eval envs; off, so that every eval episode runs its full horizon"""
     num_steps: Optional[int] = None
     """steps per env per rollout (default: 50 on GPU, 100 on CPU)"""
-    num_eval_steps: int = 50
-    """steps per env per evaluation; at least the task's max episode steps, or no episode finishes"""
+    num_eval_steps: Optional[int] = None
+    """steps per env per evaluation: below the task's max episode steps no episode finishes (default: those steps, so
+    each eval env plays one whole episode; at most 1,000, or 50 for a task without them)"""
     reconfiguration_freq: Optional[int] = None
     """how often (in resets) the training envs rebuild their scenes; None: the task's default"""
     eval_reconfiguration_freq: Optional[int] = 1
@@ -414,7 +415,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
     next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
     next_done = torch.zeros(envs.num_envs, device=device)
-    eval_success, start_time, start_step = float("nan"), time.time(), global_step
+    eval_summary, start_time, start_step = "eval success_once nan", time.time(), global_step
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
     # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
     rollout_threads = torch.get_num_threads()
@@ -425,13 +426,14 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
         return run_dir / name
 
     def evaluate_and_checkpoint(name):  # on the main rank, which alone has eval envs
-        nonlocal eval_success
+        nonlocal eval_summary
         if not RANKS.main:
             return
         agent.eval()
         metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed + global_step)
         logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
-        eval_success = metrics.get("success_once", float("nan"))
+        key = "success_once" if "success_once" in metrics or "return" not in metrics else "return"  # no success test
+        eval_summary = f"eval {key} {metrics.get(key, float('nan')):.2f}"
         if args.save_model:
             checkpoint(name, evaluated=True)
 
@@ -490,14 +492,14 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                                             update_time=update_time), global_step)
                 eta = elapsed / (iteration - first_iteration + 1) * (args.num_iterations - iteration)
                 RANKS.print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-                            f"eval success_once {eval_success:.2f} | ETA {datetime.timedelta(seconds=int(eta))}")
+                            f"{eval_summary} | ETA {datetime.timedelta(seconds=int(eta))}")
                 if signum is not None:
                     stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
         except EnvWorkerError as e:
             stop_with_checkpoint(str(e), 1)
         evaluate_and_checkpoint("final_ckpt.pt")
     took = datetime.timedelta(seconds=int(time.time() - start_time))
-    RANKS.print(f"done: {global_step} steps in {took}, eval success_once {eval_success:.2f}"
+    RANKS.print(f"done: {global_step} steps in {took}, {eval_summary}"
                 + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
 
 
@@ -528,6 +530,7 @@ def main(argv: Optional[list[str]] = None):
         # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
         with StopSignals(until="once the envs are built") as stop:
             check_env_id(args.env_id)
+            check_eval_steps(args)
             if args.checkpoint:
                 ckpt = load_checkpoint(args.checkpoint)
             device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
@@ -564,8 +567,6 @@ def main(argv: Optional[list[str]] = None):
             print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
                   f"{nothing_lost(run_dir)}", file=sys.stderr)
             sys.exit(128 + stop.signum)
-        if RANKS.main:
-            warn_short_eval(args, eval_envs)
         if args.evaluate:
             return run_evaluation_only(args, eval_envs, ckpt, device)
         train(args, run_dir, envs, eval_envs, ckpt, device, backend)
@@ -609,6 +610,7 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # PickCube-v1's arm keep still at the goal (docs/design.md, "The CPU preset").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
+MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
 
@@ -764,12 +766,18 @@ def run_directory(args: Args) -> Path:
     return run_dir
 
 
-def warn_short_eval(args: Args, eval_envs):
-    horizon = eval_envs.max_episode_steps
-    if horizon is not None and args.num_eval_steps < horizon:
-        print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps "
-              f"({horizon}): with partial resets off no eval episode can finish, so eval metrics stay empty. Use "
-              f"--num-eval-steps {horizon}.")
+def check_eval_steps(args: Args):
+    """--num-eval-steps: by default the task's whole episode, the official protocol (eval envs never reset early)."""
+    horizon = gym.registry[args.env_id].max_episode_steps
+    if args.num_eval_steps is None:
+        args.num_eval_steps = min(horizon or 50, MAX_EVAL_STEPS)
+        if args.num_eval_steps < (horizon or 0):
+            RANKS.print(f"note: evaluations stop at {MAX_EVAL_STEPS} steps, not {args.env_id}'s {horizon}: the "
+                        "episodes that end by then count (--num-eval-steps sets it)")
+    elif horizon is not None and args.num_eval_steps < horizon:
+        RANKS.print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps "
+                    f"({horizon}): with partial resets off no eval episode can finish, so eval metrics stay empty. "
+                    f"Use --num-eval-steps {horizon}.")
 
 
 # -------------------------------------------------------------------------------------------------------- Environments
@@ -840,7 +848,7 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Option
     from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
     from mani_skill.utils.wrappers.record import RecordEpisode
     env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
-    if isinstance(env.action_space, gym.spaces.Dict):
+    if isinstance(env.action_space, gym.spaces.Dict):  # two-robot tasks; RecordEpisode samples actions as one array
         env = FlattenActionSpaceWrapper(env)
     if record is not None:
         env = RecordEpisode(env, video_fps=30, avoid_overwriting_video=True, **record)  # a resumed run's go on
@@ -851,7 +859,9 @@ def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
     """One ManiSkill CPU env (CPU simulation runs one env per ManiSkill instance), with numpy in and out."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
-    return CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
+    cpu_env = CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
+    cpu_env.action_space = env.action_space  # it shows the unwrapped env's, unflattened, though it steps through env
+    return cpu_env
 
 
 def video_trigger(step: int, num_steps: int, every: int) -> bool:
@@ -989,7 +999,7 @@ class EnvWorkerPool:
         episodes."""
         state = policy_state(agent)
         self._send([("evaluate", (state, num_eval_steps, seed + group.start)) for group in self.groups])
-        results = self._answers()
+        results = self._answers(self.timeout * max(1.0, num_eval_steps / 100))  # a rollout's time per 100 steps
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
         return dict({k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys},
@@ -1015,21 +1025,21 @@ class EnvWorkerPool:
                 raise self._failure(worker, None) from None
             self.pending.add(worker)
 
-    def _answers(self) -> list:
-        return [self._answer(worker) for worker in range(len(self.pipes))]
+    def _answers(self, timeout: Optional[float] = None) -> list:
+        return [self._answer(worker, timeout or self.timeout) for worker in range(len(self.pipes))]
 
-    def _answer(self, worker: int):
+    def _answer(self, worker: int, timeout: float):
         pipe = self.pipes[worker]
         try:
-            status, result = pipe.recv() if pipe.poll(self.timeout) else ("hung", None)
+            status, result = pipe.recv() if pipe.poll(timeout) else ("hung", None)
         except (EOFError, OSError):
             status, result = "died", None
         if status != "ok":
-            raise self._failure(worker, result)
+            raise self._failure(worker, result, timeout)
         self.pending.discard(worker)
         return result
 
-    def _failure(self, worker: int, error: Optional[str]) -> EnvWorkerError:
+    def _failure(self, worker: int, error: Optional[str], timeout: Optional[float] = None) -> EnvWorkerError:
         self.failed = True
         process = self.processes[worker]
         name = f"{self.name} {worker} (pid {process.pid})"
@@ -1038,7 +1048,7 @@ class EnvWorkerPool:
         process.join(1.0)  # a dying worker's exit code comes shortly
         if process.exitcode is not None:
             return EnvWorkerError(f"{name} died with exit code {process.exitcode}")
-        return EnvWorkerError(f"{name} did not answer within {self.timeout:g}s (--env-worker-timeout)")
+        return EnvWorkerError(f"{name} did not answer within {timeout or self.timeout:g}s (--env-worker-timeout)")
 
     def close(self):
         """Idle workers close their envs (RecordEpisode saves its files then) and exit; failed or busy ones are

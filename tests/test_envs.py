@@ -29,7 +29,8 @@ def test_env_worker_count_shares_the_envs_evenly(num_envs, max_workers, expected
 def make_pushcube(env_workers: int, for_eval: bool = False, **kwargs):
     """4 PushCube-v1 CPU envs (training or eval) in `env_workers` processes."""
     args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, num_eval_envs=4,
-                                              env_workers=env_workers, capture_video=False, **kwargs),
+                                              num_eval_steps=50, env_workers=env_workers, capture_video=False,
+                                              **kwargs),
                                      cuda_available=False)
     envs = ppo.make_envs(args, backend, 4, torch.device("cpu"), for_eval=for_eval)
     assert envs.num_envs == 4 and len(envs.processes) == env_workers == len(envs.groups)
