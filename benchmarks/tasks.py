@@ -68,7 +68,7 @@ def run_task(env_id: str, timeout: float) -> dict:
     elif rc == 0:
         result = "trains; no eval episode finished"
     else:
-        result = f"error: {(lines or ['(no output)'])[-1][:150]}"
+        result = f"error: {(lines or ['(no output)'])[-1].removeprefix('error: ')[:150]}"
     return dict(obs=ckpt.get("obs_shape"), act=ckpt.get("act_shape"), result=result, seconds=seconds)
 
 
