@@ -10,12 +10,11 @@ the plumbing: argument checks, the envs (in this process, or a pool of CPU env w
 logs, torchrun's ranks, signals.
 """
 
-
-from __future__ import annotations
 import contextlib
 import datetime
 import difflib
 import functools
+import inspect
 import io
 import json
 import multiprocessing as mp
@@ -29,7 +28,7 @@ import threading
 import time
 import zipfile
 from collections import defaultdict
-from dataclasses import asdict, dataclass, fields
+from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, Optional
 import gymnasium as gym
@@ -139,7 +138,6 @@ class Args:
     bootstrap_at_done: Literal["always", "truncated"] = "always"
     """bootstrap with V(final observation) at every episode end (upstream's choice), or only at truncations"""
 
-    # filled in by resolve_args
     batch_size: int = 0
     """(computed) num_envs * num_steps"""
     minibatch_size: int = 0
@@ -293,8 +291,7 @@ def compute_gae(rewards, values, dones, final_values, next_value, next_done, gam
 
 # ---------------------------------------------------------------------------------------------------------- PPO update
 def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, entropy, mean, args: Args):
-    """The clipped surrogate, the (optionally clipped) value loss, the entropy bonus and the penalty on the policy's
-    squared mean; returns (loss, stats)."""
+    """The clipped surrogate, (optionally clipped) value loss, the entropy bonus, the mean's penalty: (loss, stats)."""
     logratio = newlogprob - oldlogprob
     ratio = logratio.exp()
     clipped_ratio = torch.clamp(ratio, 1 - args.clip_coef, 1 + args.clip_coef)
@@ -311,8 +308,7 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss + args.mean_l2_coef * mean_l2_loss
     with torch.no_grad():
         stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
-                     mean_l2_loss=mean_l2_loss.detach(),
-                     old_approx_kl=(-logratio).mean(),
+                     mean_l2_loss=mean_l2_loss.detach(), old_approx_kl=(-logratio).mean(),
                      approx_kl=((ratio - 1) - logratio).mean(),
                      clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
     return loss, stats
@@ -356,11 +352,10 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
             optimizer.step()
         if kl_stop:
             break
-    y_pred, y_true = b_values, b_returns
-    var_y = y_true.var()
+    var_y = b_returns.var()
     out = {k: float(v) for k, v in stats.items()}
     out["clipfrac"] = float(torch.stack(clipfracs).mean())
-    out["explained_variance"] = float("nan") if var_y == 0 else float(1 - (y_true - y_pred).var() / var_y)
+    out["explained_variance"] = float("nan") if var_y == 0 else float(1 - (b_returns - b_values).var() / var_y)
     nonfinite["parameters"] = ~torch.stack([torch.isfinite(p).all() for p in agent.parameters()]).all()
     diverged = next((k for k, bad in nonfinite.items() if bad), None)
     return out, diverged
@@ -368,8 +363,7 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
 
 # ---------------------------------------------------------------------------------------------------------- Evaluation
 def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[str, float]:
-    """The deterministic policy (the Gaussian's mean) for num_eval_steps from a seeded reset; means over the episodes
-    that finished."""
+    """The deterministic policy (the Gaussian's mean), num_eval_steps from a seeded reset: finished episodes' means."""
     bounds = action_bounds(eval_envs, device)
     obs, _ = eval_envs.reset(seed=seed)
     stats = EpisodeStats()
@@ -429,7 +423,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
         nonlocal eval_summary
         if not RANKS.main:
             return
-        agent.eval()
         metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed + global_step)
         logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
         key = "success_once" if "success_once" in metrics or "return" not in metrics else "return"  # no success test
@@ -440,7 +433,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
     def stop_with_checkpoint(reason: str, code):
         if RANKS.main:
             path = checkpoint("last_ckpt.pt")
-            logger.close()
+            logger.write("close")
             print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
             print(f"resume with: {RANKS.launcher} {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
         elif code == 1:  # this rank's own failure; a signal is reported by the main rank
@@ -460,7 +453,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                     optimizer.param_groups[0]["lr"] = (1.0 - global_step / args.total_timesteps) * args.learning_rate
 
                 rollout_start = time.time()
-                agent.eval()
                 next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, next_obs, next_done, args)
                 with torch.no_grad():
                     next_value = agent.get_value(next_obs).view(-1)
@@ -469,7 +461,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 rollout_time = time.time() - rollout_start
 
                 update_start = time.time()
-                agent.train()
                 torch.set_num_threads(update_threads)
                 losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
                 torch.set_num_threads(rollout_threads)
@@ -522,15 +513,13 @@ def main(argv: Optional[list[str]] = None):
     if args.resume:  # the run goes on from its step with the batches that fit, whatever their size now
         args.num_iterations = ckpt["iteration"] + (args.total_timesteps - ckpt["global_step"]) // args.batch_size
         if args.num_iterations <= ckpt["iteration"]:
-            fail(f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps "
-                 f"{args.total_timesteps} steps, with no room for a batch of {args.batch_size}; pass a larger "
-                 "--total-timesteps to train further")
+            fail(f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps {args.total_timesteps} "
+                 f"steps, with no room for a batch of {args.batch_size}; pass a larger --total-timesteps to go on")
     envs = eval_envs = run_dir = None
     try:
         # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
         with StopSignals(until="once the envs are built") as stop:
-            check_env_id(args.env_id)
-            check_eval_steps(args)
+            check_task(args)
             if args.checkpoint:
                 ckpt = load_checkpoint(args.checkpoint)
             device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
@@ -545,6 +534,7 @@ def main(argv: Optional[list[str]] = None):
                 run_dir = run_directory(args)
                 check_writable(run_dir)
             check_vulkan()
+            check_assets(args.env_id)
 
             random.seed(args.seed)
             np.random.seed(args.seed)
@@ -585,11 +575,9 @@ def main(argv: Optional[list[str]] = None):
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
-    """--evaluate: the checkpoint's policy over the eval envs; metrics to stdout and JSON, trajectories to
-    test_videos/."""
+    """--evaluate: the checkpoint's policy on the eval envs; metrics to stdout and JSON, trajectories to test_videos/"""
     agent = Agent(eval_envs).to(device)
     load_agent(agent, ckpt, args.checkpoint, eval_envs)
-    agent.eval()
     metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed)
     print(json.dumps(metrics, indent=2))
     if args.save_trajectory:
@@ -603,11 +591,9 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     print(f"wrote {out}")
 
 
-# ============================================================================================ Supporting code
-# ------------------------------------------------------------------------------------------------ Arguments and checks
-# Upstream's defaults on GPU. CPU simulation affords a few envs only, and their small batches made PPO unstable; a
-# 1600-step batch in minibatches of 400 learned PushCube-v1 and held it, and a pull of the mean toward 0 let
-# PickCube-v1's arm keep still at the goal (docs/design.md, "The CPU preset").
+# ======================================================================== Supporting code: arguments and checks
+# Upstream's defaults on GPU. CPU simulation's few envs need larger batches, and a pull of the mean toward 0 keeps
+# PickCube-v1's arm still at the goal (docs/design.md, "The CPU preset").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
 MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
@@ -643,9 +629,7 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     cpu_envs = cpu_default_num_envs(args.num_eval_envs) * RANKS.nodes  # --num-envs counts every rank's envs
     defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     preset = [f"{k}={v}" for k, v in defaults.items() if getattr(args, k) is None]
-    for k, v in defaults.items():
-        if getattr(args, k) is None:
-            setattr(args, k, v)
+    args = replace(args, **{k: v for k, v in defaults.items() if getattr(args, k) is None})
     if backend == "cpu" and args.capture_video and "capture_video" not in given:
         args.capture_video = False  # lavapipe renders ~0.1 s a frame: eval videos would take most of a CPU run
         preset.append("capture_video=False")
@@ -722,12 +706,49 @@ def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
     return args
 
 
-def check_env_id(env_id: str):
-    import mani_skill.envs  # noqa: F401  (registers the tasks with gymnasium)
-    if env_id not in gym.registry:
-        close = difflib.get_close_matches(env_id, [k for k in gym.registry if "-v" in k], n=3, cutoff=0.5)
-        hint = f"; did you mean {', '.join(close)}?" if close else "; see mani_skill.envs for the registered tasks"
-        fail(f"unknown --env-id {env_id!r}{hint}")
+def check_assets(env_id: str):
+    """The task's missing assets: asked for at a terminal and downloaded by one process a node, or named with the
+    command that fetches them. ManiSkill would ask midway through making an env, in a worker with no terminal."""
+    from mani_skill.utils import assets, download_asset
+    missing = missing_assets(env_id)
+    needs = f"{env_id} needs assets that are not downloaded ({', '.join(missing)})"
+    fetch = " && ".join(f"python -m mani_skill.utils.download_asset {asset_id}" for asset_id in missing)
+    problem = f"{needs}; fetch them with `{fetch}`" if missing and RANKS.local_rank == 0 else None  # a node asks once
+    asks = os.getenv("MS_SKIP_ASSET_DOWNLOAD_PROMPT") == "1" or (sys.stdin is not None and sys.stdin.isatty())
+    if problem and asks and download_asset.prompt_yes_no(f"{needs}. Download them now?"):
+        try:
+            for source in sum(missing.values(), []):
+                download_asset.download(assets.DATA_SOURCES[source])
+            problem = None
+        except Exception as e:  # offline: URLError; a bad download: OSError; from Hugging Face: its own errors
+            problem = f"{needs}, and downloading them failed ({type(e).__name__}: {e}); fetch them with `{fetch}`"
+    problems = [p for p in RANKS.gather(problem) if p]  # the other ranks wait for their node's download
+    if problems:
+        fail(problems[0])
+
+
+def missing_assets(env_id: str) -> dict[str, list[str]]:
+    """ManiSkill's asset ids for the task and the robots it loads (its __init__'s robot_uids, or the robot it passes
+    up, as PickCubeWidowXAI-v1's "widowxai"), each with its data sources that are not downloaded."""
+    from mani_skill.agents import REGISTERED_AGENTS
+    from mani_skill.utils import assets
+    from mani_skill.utils.registration import REGISTERED_ENVS
+    robots, spec = None, REGISTERED_ENVS[env_id]
+    for init in [vars(c)["__init__"] for c in spec.cls.__mro__ if inspect.isfunction(vars(c).get("__init__"))]:
+        param = inspect.signature(init).parameters.get("robot_uids")
+        robots = param.default if param is not None else [c for c in init.__code__.co_consts if c in REGISTERED_AGENTS]
+        if robots:
+            break
+    robots = robots if isinstance(robots, (list, tuple)) else [robots]  # a uid, an agent class, or one per robot
+    ids = list(spec.asset_download_ids or []) + [i for r in robots if r in REGISTERED_AGENTS
+                                                 for i in REGISTERED_AGENTS[r].asset_download_ids]
+    def downloaded(source):  # ManiSkill's own check passes the empty folder that a failed download leaves
+        path = Path(assets.DATA_SOURCES[source].output_dir) / assets.DATA_SOURCES[source].target_path
+        return path.is_file() or path.is_dir() and any(path.iterdir())
+    groups = {i: assets.expand_data_group_into_individual_data_source_ids(i) if i in assets.DATA_GROUPS else [i]
+              for i in dict.fromkeys(ids)}
+    missing = {i: [s for s in sources if not downloaded(s)] for i, sources in groups.items()}
+    return {i: sources for i, sources in missing.items() if sources}
 
 
 def check_vulkan():
@@ -741,8 +762,7 @@ def check_vulkan():
 
 
 def check_writable(run_dir: Path):
-    """Creates the run directory's parent and proves it writable; the run directory itself comes with the first file,
-    so a run that fails its checks leaves no empty one behind."""
+    """Proves the run directory's parent writable; the directory itself comes with the first file, after the checks."""
     try:
         run_dir.parent.mkdir(parents=True, exist_ok=True)
         probe = run_dir.parent / f".write_test_{os.getpid()}"
@@ -756,7 +776,7 @@ def run_directory(args: Args) -> Path:
     """The resumed run's directory, or a new one (runs/{exp_name} or a generated name) that holds no earlier run."""
     if args.resume:
         return Path(args.resume).parent
-    started = RANKS.from_main(int(time.time()))  # under torchrun, rank 0's clock names the run for every rank
+    started = RANKS.gather(int(time.time()))[0]  # under torchrun, rank 0's clock names the run for every rank
     run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{started}")
     earlier = latest_checkpoint(run_dir)
     if earlier:
@@ -766,9 +786,15 @@ def run_directory(args: Args) -> Path:
     return run_dir
 
 
-def check_eval_steps(args: Args):
-    """--num-eval-steps: by default the task's whole episode, the official protocol (eval envs never reset early)."""
-    horizon = gym.registry[args.env_id].max_episode_steps
+def check_task(args: Args):
+    """--env-id names a ManiSkill task; --num-eval-steps defaults to its whole episode, the official protocol."""
+    import mani_skill.envs  # noqa: F401  (registers the tasks)
+    from mani_skill.utils.registration import REGISTERED_ENVS  # ManiSkill's tasks, not gymnasium's others
+    if args.env_id not in REGISTERED_ENVS:
+        close = difflib.get_close_matches(args.env_id, list(REGISTERED_ENVS), n=3, cutoff=0.5)
+        hint = f"; did you mean {', '.join(close)}?" if close else "; see mani_skill.envs for the registered tasks"
+        fail(f"unknown --env-id {args.env_id!r}{hint}")
+    horizon = REGISTERED_ENVS[args.env_id].max_episode_steps
     if args.num_eval_steps is None:
         args.num_eval_steps = min(horizon or 50, MAX_EVAL_STEPS)
         if args.num_eval_steps < (horizon or 0):
@@ -776,14 +802,12 @@ def check_eval_steps(args: Args):
                         "episodes that end by then count (--num-eval-steps sets it)")
     elif horizon is not None and args.num_eval_steps < horizon:
         RANKS.print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps "
-                    f"({horizon}): with partial resets off no eval episode can finish, so eval metrics stay empty. "
-                    f"Use --num-eval-steps {horizon}.")
+                    f"({horizon}): no eval episode can end, so eval metrics stay empty; use --num-eval-steps {horizon}")
 
 
 # -------------------------------------------------------------------------------------------------------- Environments
 def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, record: Optional[dict] = None):
-    """Training or evaluation envs, with one set of methods (reset, rollout, evaluate, check_workers, close): in this
-    process (LocalEnvs: GPU simulation, or one CPU env) or in CPU env worker processes (EnvWorkerPool)."""
+    """Training or eval envs behind one interface: in this process (LocalEnvs) or in CPU env workers (EnvWorkerPool)."""
     from mani_skill.utils.gym_utils import find_max_episode_steps_value
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
     try:
@@ -912,8 +936,7 @@ class LocalEnvs:
 
 
 class CPUEnvs:
-    """A share of the CPU envs (one ManiSkill instance each, as CPU simulation has them), stepped one after another in
-    this process and seen as ManiSkillVectorEnv is: the envs of one CPU env worker."""
+    """A CPU env worker's envs (a ManiSkill instance each), stepped one after another, seen as ManiSkillVectorEnv is."""
 
     def __init__(self, env_fns):
         self.envs = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
@@ -995,10 +1018,8 @@ class EnvWorkerPool:
         return next_obs, next_done, stats, float(np.mean(step_times))
 
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
-        """evaluate() in every worker at once, over its own envs (env i reset with seed + i); the means over all their
-        episodes."""
-        state = policy_state(agent)
-        self._send([("evaluate", (state, num_eval_steps, seed + group.start)) for group in self.groups])
+        """evaluate() in every worker at once on its own envs (env i reset with seed + i): all their episodes' means."""
+        self._send([("evaluate", (policy_state(agent), num_eval_steps, seed + group.start)) for group in self.groups])
         results = self._answers(self.timeout * max(1.0, num_eval_steps / 100))  # a rollout's time per 100 steps
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
@@ -1006,8 +1027,7 @@ class EnvWorkerPool:
                     num_episodes=total)
 
     def raw_step(self, actions) -> tuple:
-        """One step of every worker's envs, waiting for all of them, for benchmarks: observations, rewards,
-        terminations, truncations."""
+        """One step of every worker's envs, waiting for all, for benchmarks: obs, rewards, terminations, truncations."""
         self._send([("raw_step", actions[group].cpu().numpy()) for group in self.groups])
         return tuple(torch.from_numpy(np.concatenate(parts)) for parts in zip(*self._answers()))
 
@@ -1051,8 +1071,7 @@ class EnvWorkerPool:
         return EnvWorkerError(f"{name} did not answer within {timeout or self.timeout:g}s (--env-worker-timeout)")
 
     def close(self):
-        """Idle workers close their envs (RecordEpisode saves its files then) and exit; failed or busy ones are
-        killed."""
+        """Idle workers close their envs (RecordEpisode saves its files then) and exit; failed or busy ones: killed."""
         if not (self.failed or self.pending):
             for pipe in self.pipes:
                 with contextlib.suppress(OSError):
@@ -1069,8 +1088,8 @@ class EnvWorkerPool:
 
 
 def env_worker(pipe, env_fns: list, torch_seed: int):
-    """A CPU env worker: builds its envs, sends their spaces, then answers each command with ("ok", numpy arrays)
-    until "close"; on an exception it answers ("error", what was raised) and exits."""
+    """A CPU env worker: builds its envs, sends their spaces, answers commands with ("ok", numpy arrays) until "close";
+    on an exception it answers ("error", what was raised) and exits."""
     for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops the workers
         signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)  # the other workers have the other cores
@@ -1094,8 +1113,7 @@ def env_worker(pipe, env_fns: list, torch_seed: int):
 
 
 def answer(envs: LocalEnvs, agent, command: str, data):
-    """A worker's answer to one command, in numpy arrays and floats: tensors would travel through the pipe as shared
-    memory that outlives the call."""
+    """A worker's answer to one command in numpy arrays and floats (tensors would cross the pipe as lasting memory)."""
     if command == "reset":
         return envs.reset(data).numpy()
     if command == "raw_step":
@@ -1156,10 +1174,6 @@ class WriteError(RuntimeError):
     """A file of the run could not be written: a full disk, a quota, a read-only directory."""
 
 
-def write_error(path: Path, error: OSError) -> WriteError:
-    return WriteError(f"cannot write {path} ({error.strerror or error})")
-
-
 def write_atomically(path: Path, data: bytes):
     """A synced temporary file renamed to `path`, so that a crash never leaves it truncated; a failure: WriteError."""
     tmp = path.with_name(path.name + ".tmp")
@@ -1172,7 +1186,7 @@ def write_atomically(path: Path, data: bytes):
     except OSError as e:
         with contextlib.suppress(OSError):
             tmp.unlink(missing_ok=True)
-        raise write_error(path, e) from None
+        raise WriteError(f"cannot write {path} ({e.strerror or e})") from None
 
 
 def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs, evaluated: bool):
@@ -1262,7 +1276,7 @@ def merge_env_trajectories(out: Path):
             part.parent.rmdir()
 
 
-class Logger:
+class Logger(contextlib.AbstractContextManager):
     """TensorBoard scalars in the run directory (wandb syncs them with --track). A failed write, which TensorBoard's
     thread raises at the next call, becomes a WriteError naming the event file."""
 
@@ -1280,7 +1294,7 @@ class Logger:
             yield
         except OSError as e:
             files = sorted(self.run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
-            raise write_error(files[-1] if files else self.run_dir, e) from None
+            raise WriteError(f"cannot write {files[-1] if files else self.run_dir} ({e.strerror or e})") from None
 
     def write(self, method: str, *args):  # SummaryWriter's add_scalar, add_text or close, on the main rank
         with self.errors():
@@ -1291,31 +1305,23 @@ class Logger:
         for k, v in values.items():
             self.write("add_scalar", f"{prefix}/{k}", v, step)
 
-    def close(self):
-        self.write("close")
-
-    def __enter__(self):
-        return self
-
     def __exit__(self, exc_type, *_):
         if exc_type is None:
-            self.close()
+            self.write("close")
         else:  # on the way out of a failure, the first error is the one to report
             with contextlib.suppress(WriteError):
-                self.close()
+                self.write("close")
 
 
 def quiet_write_errors(hook_args):
-    """threading.excepthook: a thread's failed write is reported by the main thread in one line (Logger); its
-    traceback would only repeat it."""
+    """threading.excepthook: the main thread reports a thread's failed write in one line (Logger), with no traceback."""
     if not issubclass(hook_args.exc_type, OSError):
         threading.__excepthook__(hook_args)
 
 
 # ---------------------------------------------------------------------------------------------- Several ranks: torchrun
 class Ranks:
-    """This process's place in a torchrun job (RANK, WORLD_SIZE, LOCAL_RANK, LOCAL_WORLD_SIZE), or in a job of one,
-    where every collective is the value itself. Rank 0, the main rank, alone logs, prints, evaluates and saves."""
+    """This process's place in a torchrun job (RANK, WORLD_SIZE, ...) or a job of one; rank 0 alone logs, evaluates."""
 
     def __init__(self, environ=os.environ):
         self.rank, self.world = int(environ.get("RANK", 0)), int(environ.get("WORLD_SIZE", 1))
@@ -1358,17 +1364,16 @@ class Ranks:
         if self.main:
             print(line, flush=True)
 
-    def from_main(self, value):
-        """The main rank's `value` (any picklable object), on every rank."""
-        box = [value]
+    def gather(self, value) -> list:
+        """Every rank's `value` (any picklable object), in rank order, on every rank."""
+        everyone = [value] * self.world
         if self.world > 1:
             with self.reaching_the_others():
-                torch.distributed.broadcast_object_list(box, 0)
-        return box[0]
+                torch.distributed.all_gather_object(everyone, value)
+        return everyone
 
     def start_alike(self, agent):
-        """Gives every rank the main rank's parameters (the averaged gradients keep them identical), then its own
-        action noise and env resets, deterministically for a seed and world size."""
+        """Every rank takes the main rank's parameters (averaged gradients keep them alike), then its own noise seed."""
         if self.world > 1:
             params = list(agent.parameters())
             flat = torch.nn.utils.parameters_to_vector(params).detach()
@@ -1403,10 +1408,7 @@ class Ranks:
         """Once per iteration: every rank's episode statistics, the first stop signal and divergence of any rank."""
         if self.world == 1:
             return stats, signum, diverged
-        everyone = [None] * self.world
-        mine = ({k: float(v) for k, v in stats.sums.items()}, int(stats.count), signum, diverged)
-        with self.reaching_the_others():
-            torch.distributed.all_gather_object(everyone, mine)
+        everyone = self.gather(({k: float(v) for k, v in stats.sums.items()}, int(stats.count), signum, diverged))
         merged = EpisodeStats()
         for sums, count, _, _ in everyone:
             for k, v in sums.items():
@@ -1427,12 +1429,12 @@ RANKS = Ranks()
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # stop after the iteration: Ctrl-C, kill, Slurm's preemption notice
 
 
+@dataclass
 class StopSignals:
     """The first SIGINT/SIGTERM asks to stop at the next safe point (`until`: the end of an iteration, or once the envs
     are built); a second one raises KeyboardInterrupt at once."""
 
-    def __init__(self, until: str = "after this iteration"):
-        self.until = until
+    until: str = "after this iteration"
 
     def __enter__(self):
         self.signum = None

@@ -8,13 +8,11 @@ Each task gets ppo.py's defaults but for the sizes of one short iteration (2 env
 each, 2 eval envs, an evaluation before and after it, no video), in a temporary directory, with no terminal on its
 standard input. A row: the task, its observation and action sizes (from the run's checkpoint), its max episode steps,
 the result and the seconds the run took. "trains and evaluates" means the run exited 0 and at least one evaluation
-episode finished with finite metrics; "missing assets" names the asset ids that ManiSkill's registry lists for the
-task and its robots and that are not downloaded (the run is not started: ManiSkill would ask on a terminal that is
-not there); "error" gives the run's last line.
+episode finished with finite metrics; "missing assets" names the asset ids of the task and its robots that are not downloaded, as
+ppo.py finds them (ppo.missing_assets; the run is not started: with no terminal ppo.py would refuse in one line); "error" gives the run's last line.
 """
 
 import argparse
-import inspect
 import math
 import os
 import subprocess
@@ -24,27 +22,10 @@ import time
 from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(ROOT))
+import ppo  # noqa: E402
 RUN = ["--sim-backend", "cpu", "--num-envs", "2", "--env-workers", "2", "--num-steps", "20", "--total-timesteps", "40",
        "--num-minibatches", "2", "--num-eval-envs", "2", "--eval-freq", "1", "--no-capture-video", "--exp-name", "t"]
-
-
-def missing_assets(spec) -> list[str]:
-    """The asset ids of the task and of its default robots that are not downloaded, from ManiSkill's registries."""
-    from mani_skill.agents import REGISTERED_AGENTS
-    from mani_skill.utils import assets
-
-    robots = inspect.signature(spec.cls.__init__).parameters.get("robot_uids")
-    robots = robots.default if robots is not None and robots.default is not inspect.Parameter.empty else ()
-    ids = list(spec.asset_download_ids or [])
-    for robot in [robots] if isinstance(robots, str) else list(robots or ()):
-        if robot in REGISTERED_AGENTS:
-            ids += REGISTERED_AGENTS[robot].asset_download_ids
-    def downloaded(asset_id):  # a group (partnet_mobility_cabinet: 57 cabinets) is downloaded when all of it is
-        group = assets.DATA_GROUPS.get(asset_id)
-        members = assets.expand_data_group_into_individual_data_source_ids(asset_id) if group else [asset_id]
-        return all(assets.is_data_source_downloaded(m) for m in members)
-
-    return sorted({i for i in ids if not downloaded(i)})
 
 
 def run_task(env_id: str, timeout: float) -> dict:
@@ -97,7 +78,7 @@ def main():
     print("\n".join(rows), flush=True)
     for env_id in opts.tasks or list(REGISTERED_ENVS):
         spec = REGISTERED_ENVS[env_id]
-        missing = missing_assets(spec)
+        missing = ppo.missing_assets(env_id)  # what ppo.py refuses to start without, at no terminal
         if missing:
             row = dict(obs=None, act=None, result=f"missing assets: {', '.join(missing)}", seconds=0.0)
         else:

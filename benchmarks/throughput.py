@@ -41,8 +41,7 @@ def main():
 
     args = tyro.cli(ppo.Args, args=["--env-id", opts.env_id, *opts.ppo_flags])
     args, backend = ppo.resolve_args(args, torch.cuda.is_available())
-    ppo.check_env_id(args.env_id)
-    ppo.check_eval_steps(args)  # as main() does: whole episodes unless --num-eval-steps is given
+    ppo.check_task(args)  # as main() does: whole episodes unless --num-eval-steps is given
     device = torch.device("cuda" if backend == "gpu" else "cpu")
     torch.manual_seed(args.seed)  # as main() does: the same policy and noise every time, so the figures repeat
     torch.distributions.Distribution.set_default_validate_args(False)

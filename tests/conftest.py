@@ -43,7 +43,7 @@ class Result:
                 f"--- stderr (tail) ---\n{self.stderr[-3000:]}")
 
 
-def run_ppo(args, cwd, env=None, timeout=240, python_flags=()) -> Result:
+def run_ppo(args, cwd, env=None, timeout=240, python_flags=(), script=PPO_PATH) -> Result:
     """Runs `python ppo.py *args` with cwd `cwd` (a tmp dir); `env` entries are added to a copy of os.environ."""
     full_env = dict(os.environ)
     full_env.pop("CUDA_VISIBLE_DEVICES", None)
@@ -52,8 +52,8 @@ def run_ppo(args, cwd, env=None, timeout=240, python_flags=()) -> Result:
     cwd = Path(cwd)
     cwd.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    proc = subprocess.run([sys.executable, *python_flags, str(PPO_PATH), *map(str, args)], cwd=cwd, env=full_env,
-                          capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run([sys.executable, *python_flags, str(script), *map(str, args)], cwd=cwd, env=full_env,
+                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)  # no terminal
     return Result(proc.returncode, proc.stdout, proc.stderr, time.time() - start, cwd)
 
 

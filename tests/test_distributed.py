@@ -118,9 +118,10 @@ RUN = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-envs", "4", "--
 ITER_LINE = re.compile(r"^iter (\d+)/(\d+) \| step (\d+)", re.M)
 
 
-def torchrun(args, cwd, timeout=300):
+def torchrun(args, cwd, timeout=300, script=PPO_PATH):
     start = time.time()
-    proc = subprocess.run([*TORCHRUN, str(PPO_PATH), *args], cwd=cwd, capture_output=True, text=True, timeout=timeout)
+    proc = subprocess.run([*TORCHRUN, str(script), *args], cwd=cwd, stdin=subprocess.DEVNULL, capture_output=True,
+                          text=True, timeout=timeout)
     return SimpleNamespace(returncode=proc.returncode, stdout=proc.stdout, stderr=proc.stderr, elapsed=time.time() - start,
                            describe=lambda: f"rc={proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
 
@@ -169,6 +170,18 @@ def test_uneven_env_split_is_one_error_printed_once(tmp_path):
     assert lines == ["error: --num-envs 3 does not split evenly over the 2 ranks of this torchrun job; pick a multiple "
                      "of 2"], result.describe()
     assert "Traceback (most recent call last):\n  File \"" + str(PPO_PATH) not in result.stderr
+
+
+def test_one_process_a_node_downloads_missing_assets_while_the_others_wait(tmp_path, monkeypatch):
+    """MS_SKIP_ASSET_DOWNLOAD_PROMPT: ManiSkill's go-ahead to download, taken once by the node's local rank 0."""
+    from test_tasks import stand_in_asset
+
+    monkeypatch.setenv("MS_ASSET_DIR", str(tmp_path / "assets"))
+    monkeypatch.setenv("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+    result = torchrun(RUN + ["--total-timesteps", "200"], tmp_path, script=stand_in_asset(tmp_path))
+    assert result.returncode == 0, result.describe()
+    assert result.stdout.count("Downloading file://") == 1, result.describe()
+    assert "iter 1/1 | step 200" in result.stdout
 
 
 def rank_processes(live) -> list[psutil.Process]:

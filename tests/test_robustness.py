@@ -343,7 +343,7 @@ def test_sigterm_to_the_process_group_stops_after_the_iteration(tmp_path):
 
 
 def test_ctrl_c_during_the_checks_before_the_envs_stops_cleanly(tmp_path):
-    """Ctrl-C while check_env_id imports ManiSkill (SAPIEN's library is loading) or check_vulkan probes the device."""
+    """Ctrl-C while check_task imports ManiSkill (SAPIEN's library is loading) or check_vulkan probes the device."""
     live = LiveRun(LONG_ARGS, tmp_path)
     try:
         deadline = time.time() + 120
