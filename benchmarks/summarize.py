@@ -2,6 +2,7 @@
 reaches a threshold, how well it holds afterwards, and eval success_at_end beside it.
 
     python benchmarks/summarize.py runs/PushCube-v1__*  [--threshold 0.9] [--until-minutes 30]
+    python benchmarks/summarize.py runs/MS-CartpoleBalance-v1__* --metric return --threshold 900  # no success test
 """
 
 import argparse
@@ -21,8 +22,8 @@ def mean(values: list) -> float:
     return sum(values) / len(values) if values else math.nan
 
 
-def summarize(run_dir: Path, threshold: float, until_minutes: float = math.inf) -> dict:
-    """The first evaluation whose success_once reaches `threshold`, and the evaluations after it that come within
+def summarize(run_dir: Path, threshold: float, until_minutes: float = math.inf, metric: str = "success_once") -> dict:
+    """The first evaluation whose eval/`metric` reaches `threshold`, and the evaluations after it that come within
     `until_minutes` of the run's first logged step."""
     scalars = load_scalars(run_dir)
     start = min(e.wall_time for series in scalars.values() for e in series) if scalars else math.nan
@@ -30,7 +31,7 @@ def summarize(run_dir: Path, threshold: float, until_minutes: float = math.inf) 
     def within_time(tag: str) -> list:
         return [e for e in scalars.get(tag, []) if (e.wall_time - start) / 60 <= until_minutes]
 
-    evals, sps = within_time("eval/success_once"), within_time("charts/SPS")
+    evals, sps = within_time(f"eval/{metric}"), within_time("charts/SPS")
     at_end = {e.step: e.value for e in scalars.get("eval/success_at_end", [])}
     hit = next((i for i, e in enumerate(evals) if e.value >= threshold), None)
     after = evals[hit + 1:] if hit is not None else []
@@ -52,7 +53,9 @@ def summarize(run_dir: Path, threshold: float, until_minutes: float = math.inf) 
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories (runs/<run_name>)")
-    parser.add_argument("--threshold", type=float, default=0.9, help="eval success_once to reach")
+    parser.add_argument("--threshold", type=float, default=0.9, help="the eval metric's value to reach")
+    parser.add_argument("--metric", default="success_once",
+                        help="the eval metric (eval/METRIC): success_once, or return for a task with no success test")
     parser.add_argument("--until-minutes", type=float, default=math.inf,
                         help="ignore what the runs logged after this many minutes of wall time")
     args = parser.parse_args()
@@ -62,7 +65,7 @@ def main():
     print(f"{'run':44s} {'steps':>9s} {'SPS':>6s} {'final':>5s} {'steps@thr':>9s} {'min@thr':>7s} {'end@thr':>7s} "
           f"{'mean after':>10s} {'end after':>9s}")
     for run in args.runs:
-        s = summarize(run, args.threshold, args.until_minutes)
+        s = summarize(run, args.threshold, args.until_minutes, args.metric)
         hit = s["steps_to_threshold"] is not None
         print(f"{s['run']:44s} {s['steps']:9d} {s['sps']:6.0f} {s['final_success']:5.2f} "
               f"{s['steps_to_threshold'] if hit else '-':>9} {s['minutes_to_threshold'] if hit else math.nan:7.1f} "

@@ -56,3 +56,14 @@ def test_a_missing_run_directory_is_one_line(tmp_path):
     assert result.returncode == 1 and result.stdout == ""
     assert result.stderr.strip() == (f"error: no run directory {tmp_path / 'gone'}; pass runs/<run_name> folders of "
                                      "ppo.py runs"), result.stderr
+
+
+def test_a_task_without_a_success_test_is_summarised_by_its_return(tmp_path):
+    writer = SummaryWriter(str(tmp_path))
+    for minute, step, ret in ((0, 0, 120.0), (5, 200, 950.0), (10, 400, 700.0), (15, 600, 990.0)):
+        writer.add_scalar("eval/return", ret, step, walltime=START + minute * 60)
+        writer.add_scalar("charts/SPS", 700.0, step, walltime=START + minute * 60)
+    writer.close()
+    s = summarize.summarize(tmp_path, threshold=900, metric="return")
+    assert (s["steps_to_threshold"], s["minutes_to_threshold"]) == (200, 5.0)
+    assert s["evals_after"] == [700.0, 990.0] and s["mean_after"] == 845.0 and math.isnan(s["at_end_after"])
