@@ -72,7 +72,7 @@ class Args:
     """torchrun: seconds a rank waits for the others (while rank 0 evaluates, say) before the job ends"""
 
     env_id: str = "PickCube-v1"
-    """the ManiSkill task id"""
+    """the ManiSkill task id (some bring settings of their own, printed at the start: ppo.py's TASK_SETTINGS)"""
     sim_backend: Literal["auto", "gpu", "cpu"] = "auto"
     """simulation backend: auto picks gpu when CUDA is available, else cpu"""
     total_timesteps: int = 10_000_000
@@ -596,6 +596,22 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # PickCube-v1's arm still at the goal (docs/design.md, "The CPU preset").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
+# Per-task values over the backend's preset; a flag given wins. CPU: this project's runs (README, "Results on CPU").
+# GPU: upstream's examples.sh (PushCube-v1 and PushT-v1's reward scale: its baselines.sh), not run here.
+UPSTREAM_GPU = dict(num_envs=1024, update_epochs=8)
+CARTPOLE = dict(num_steps=250, gamma=0.99, gae_lambda=0.95)  # upstream's, for a 1,000-step balance
+TASK_SETTINGS = {
+    "PushCube-v1": dict(gpu=dict(num_envs=2048, update_epochs=8, num_steps=20)),
+    "PickCube-v1": dict(gpu=UPSTREAM_GPU),
+    "PokeCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
+    "MS-CartpoleBalance-v1": dict(cpu=CARTPOLE,
+                                  gpu=dict(UPSTREAM_GPU, **CARTPOLE, total_timesteps=4_000_000, eval_freq=5)),
+    "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
+    "PushT-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, gamma=0.99, reward_scale=0.1, total_timesteps=25_000_000)),
+    "PegInsertionSide-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=250_000_000)),
+    "RollBall-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=80, gamma=0.95, total_timesteps=20_000_000)),
+    "TwoRobotPickCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=20_000_000)),
+}
 MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
@@ -617,8 +633,8 @@ def cpu_default_num_envs(num_eval_envs: int) -> int:
 
 
 def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset()) -> tuple[Args, str]:
-    """Pick the backend, fill the backend's defaults, derive the batch sizes and reject bad flags before any env exists.
-    `given`: the fields set on the command line, which no preset overrides."""
+    """Pick the backend, fill the task's settings and the backend's preset where the command line (`given`) left a
+    field at its default, derive the batch sizes and reject bad flags before any env exists."""
     if args.sim_backend == "gpu" and not cuda_available:
         fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
     backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
@@ -628,8 +644,11 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
              f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU", every_rank=True)
     cpu_envs = cpu_default_num_envs(args.num_eval_envs) * RANKS.nodes  # --num-envs counts every rank's envs
     defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
-    preset = [f"{k}={v}" for k, v in defaults.items() if getattr(args, k) is None]
-    args = replace(args, **{k: v for k, v in defaults.items() if getattr(args, k) is None})
+    unset = {f.name for f in fields(Args) if f.name not in given and getattr(args, f.name) == f.default}
+    task = {k: v for k, v in TASK_SETTINGS.get(args.env_id, {}).get(backend, {}).items() if k in unset}
+    values = {k: v for k, v in defaults.items() if getattr(args, k) is None} | task
+    preset = [f"{k}={v}" for k, v in values.items() if k not in task]
+    args = replace(args, **values)
     if backend == "cpu" and args.capture_video and "capture_video" not in given:
         args.capture_video = False  # lavapipe renders ~0.1 s a frame: eval videos would take most of a CPU run
         preset.append("capture_video=False")
@@ -661,8 +680,9 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
              f"--num-minibatches {args.num_minibatches}; pick a divisor of {args.batch_size // RANKS.world}")
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = args.total_timesteps // args.batch_size
-    if preset:
-        print(f"{backend.upper()} simulation preset: {', '.join(preset)}")
+    own = f"; {args.env_id}'s own: " + ", ".join(f"{k}={v}" for k, v in task.items()) if task else ""
+    if preset or task:
+        print(f"{backend.upper()} simulation preset: {', '.join(preset) or 'none'}{own}")
     return args, backend
 
 
@@ -900,8 +920,7 @@ def env_worker_count(num_envs: int, max_workers: int) -> int:
 
 def action_bounds(envs, device) -> tuple[torch.Tensor, torch.Tensor]:
     space = envs.single_action_space
-    return (torch.as_tensor(space.low, dtype=torch.float32, device=device),
-            torch.as_tensor(space.high, dtype=torch.float32, device=device))
+    return tuple(torch.as_tensor(bound, dtype=torch.float32, device=device) for bound in (space.low, space.high))
 
 
 class LocalEnvs:

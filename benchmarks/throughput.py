@@ -39,8 +39,8 @@ def main():
 
     import tyro
 
-    args = tyro.cli(ppo.Args, args=["--env-id", opts.env_id, *opts.ppo_flags])
-    args, backend = ppo.resolve_args(args, torch.cuda.is_available())
+    argv = ["--env-id", opts.env_id, *opts.ppo_flags]
+    args, backend = ppo.resolve_args(tyro.cli(ppo.Args, args=argv), torch.cuda.is_available(), ppo.flags_given(argv))
     ppo.check_task(args)  # as main() does: whole episodes unless --num-eval-steps is given
     device = torch.device("cuda" if backend == "gpu" else "cpu")
     torch.manual_seed(args.seed)  # as main() does: the same policy and noise every time, so the figures repeat

@@ -1,12 +1,14 @@
 """Args: the backend presets and the command-line flags that override them (resolve_args, flags_given)."""
 
+from dataclasses import fields
+
 import pytest
 
 import ppo
 
 
 def test_gpu_keeps_upstream_defaults():
-    args, backend = ppo.resolve_args(ppo.Args(), cuda_available=True)
+    args, backend = ppo.resolve_args(ppo.Args(env_id="PullCube-v1"), cuda_available=True)  # a task with no entry
     assert backend == "gpu"
     assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (512, 50, 32, 4)
     assert args.mean_l2_coef == 0.0
@@ -30,6 +32,36 @@ def test_cpu_preset_never_overrides_a_given_flag():
     assert args.capture_video is True
 
 
+def test_gpu_takes_upstreams_values_for_a_task_it_lists(capsys):
+    args, _ = ppo.resolve_args(ppo.Args(env_id="PushT-v1"), cuda_available=True)  # examples.sh, baselines.sh's scale
+    upstream = (args.num_envs, args.update_epochs, args.num_steps, args.gamma, args.reward_scale)
+    assert upstream == (1024, 8, 100, 0.99, 0.1)
+    assert args.num_minibatches == 32, "the preset fills what the task leaves"
+    assert "; PushT-v1's own: num_envs=1024, update_epochs=8, num_steps=100, gamma=0.99" in capsys.readouterr().out
+
+
+def test_a_flag_beats_the_tasks_value_which_beats_the_preset_which_beats_the_default(monkeypatch, capsys):
+    own = dict(num_steps=40, gamma=0.95, update_epochs=2)
+    monkeypatch.setitem(ppo.TASK_SETTINGS, "PushCube-v1", dict(ppo.TASK_SETTINGS["PushCube-v1"], cpu=own))
+    cli = ppo.Args(env_id="PushCube-v1", update_epochs=3)
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"update_epochs"}))
+    assert (args.update_epochs, args.num_steps, args.gamma) == (3, 40, 0.95), "flag, then the task's values"
+    assert (args.num_minibatches, args.gae_lambda) == (4, 0.9), "then the CPU preset, then the default"
+    line = capsys.readouterr().out.strip()
+    assert line.startswith("CPU simulation preset: num_minibatches=4, mean_l2_coef=0.01"), line
+    assert line.endswith("; PushCube-v1's own: num_steps=40, gamma=0.95"), line
+    args, _ = ppo.resolve_args(ppo.Args(env_id="PushCube-v1"), cuda_available=True)
+    assert (args.num_steps, args.gamma) == (20, 0.8), "the CPU entry stays off GPU simulation"
+
+
+def test_a_resumed_run_keeps_its_own_values_over_the_tasks(monkeypatch):
+    monkeypatch.setitem(ppo.TASK_SETTINGS, "PushCube-v1", dict(cpu=dict(gamma=0.95)))
+    resumed = ppo.Args(env_id="PushCube-v1", gamma=0.8, num_envs=4, num_steps=10, num_minibatches=2, update_epochs=1,
+                       mean_l2_coef=0.0)
+    args, _ = ppo.resolve_args(resumed, cuda_available=False, given=frozenset(f.name for f in fields(ppo.Args)))
+    assert args.gamma == 0.8, "main() counts every field of a resumed run as given"
+
+
 def test_cpu_default_num_envs_is_bounded():
     n = ppo.cpu_default_num_envs(num_eval_envs=8)
     assert 1 <= n <= 64
@@ -40,9 +72,10 @@ def test_flags_given_reads_every_spelling():
     assert ppo.flags_given(argv) == {"num_envs", "num_steps", "capture_video", "seed"}
 
 
-# ManiSkillVectorEnv asserts that GPU envs with partial resets are never reconfigured (one scene holds them all)
+# ManiSkillVectorEnv asserts that GPU envs with partial resets are never reconfigured (one scene holds them all);
+# PickCube-v1 on GPU: examples.sh's 1024 envs
 GPU_REFUSED = {
-    "training": (dict(reconfiguration_freq=5), "--reconfiguration-freq 5 with --partial-reset over 512 envs"),
+    "training": (dict(reconfiguration_freq=5), "--reconfiguration-freq 5 with --partial-reset over 1024 envs"),
     "eval": (dict(eval_partial_reset=True), "--eval-reconfiguration-freq 1 with --eval-partial-reset over 8 envs"),
 }
 
