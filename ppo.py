@@ -596,8 +596,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # PickCube-v1's arm still at the goal (docs/design.md, "The CPU preset").
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
-# Per-task values over the backend's preset; a flag given wins. CPU: this project's runs (README, "Results on CPU").
-# GPU: upstream's examples.sh (PushCube-v1 and PushT-v1's reward scale: its baselines.sh), not run here.
+# Per-task values over the backend's preset; a flag given wins. CPU: measured here (docs/design.md, "Results across
+# tasks on CPU"). GPU: upstream's examples.sh (PushCube-v1, PushT-v1's reward scale: its baselines.sh), not run here.
 UPSTREAM_GPU = dict(num_envs=1024, update_epochs=8)
 CARTPOLE = dict(num_steps=250, gamma=0.99, gae_lambda=0.95)  # upstream's, for a 1,000-step balance
 TASK_SETTINGS = {
