@@ -40,9 +40,8 @@ def main():
         if args.tag not in scalars:
             print(f"skipping {run}: no {args.tag}")
             continue
-        series = scalars[args.tag]
-        start = min(e.wall_time for s in scalars.values() for e in s)
-        label = f"{run.name.split('__')[0]} {seed_label(run)}" if run.name.count("__") >= 3 else run.name
+        series, start = logged_within(scalars, args.tag, args.until_minutes)
+        label = f"{run.name.split('__')[0]} {seed_label(run)}" if seed_label(run) != run.name else run.name
         by_step.plot([e.step for e in series], [e.value for e in series], marker=".", label=label)
         by_time.plot([(e.wall_time - start) / 60 for e in series], [e.value for e in series], marker=".", label=label)
     by_step.set_xlabel("env steps")
@@ -54,6 +53,12 @@ def main():
     by_time.legend(loc="lower right")
     fig.suptitle(args.title or args.tag)
     save(fig, args.out)
+
+
+def logged_within(scalars: dict, tag: str, until_minutes: float) -> tuple[list, float]:
+    """The tag's events within until_minutes of the run's first logged step, and that step's wall time."""
+    start = min((e.wall_time for s in scalars.values() for e in s), default=0.0)
+    return [e for e in scalars.get(tag, []) if (e.wall_time - start) / 60 <= until_minutes], start
 
 
 def seed_label(run: Path) -> str:
@@ -73,8 +78,7 @@ def grid(runs: list[Path], out: Path, until_minutes: float, title: str | None):
         for run in task_runs:
             scalars = load_scalars(run)
             tag = "eval/success_once" if "eval/success_once" in scalars else "eval/return"
-            start = min((e.wall_time for s in scalars.values() for e in s), default=0.0)
-            series = [e for e in scalars.get(tag, []) if (e.wall_time - start) / 60 <= until_minutes]
+            series, _ = logged_within(scalars, tag, until_minutes)
             ax.plot([e.step for e in series], [e.value for e in series], marker=".", label=seed_label(run))
         ax.set_title(task)
         ax.set_xlabel("env steps")
