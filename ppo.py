@@ -592,10 +592,11 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 
 
 # ======================================================================== Supporting code: arguments and checks
-# Upstream's defaults on GPU. CPU simulation's few envs need larger batches, and a pull of the mean toward 0 keeps
-# PickCube-v1's arm still at the goal (docs/design.md, "The CPU preset").
+# Upstream's defaults on GPU. CPU simulation's few envs need larger batches, a pull of the mean toward 0 keeps
+# PickCube-v1's arm still at the goal (docs/design.md, "The CPU preset"), and lavapipe's ~0.1 s a frame would make
+# eval videos most of a CPU run.
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
-CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01)  # and cpu_default_num_envs()
+CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01, capture_video=False)
 # Per-task values over the backend's preset; a flag given wins. CPU: measured here (docs/design.md, "Results across
 # tasks on CPU"). GPU: upstream's examples.sh (PushCube-v1, PushT-v1's reward scale: its baselines.sh), not run here.
 UPSTREAM_GPU = dict(num_envs=1024, update_epochs=8)
@@ -646,12 +647,9 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     unset = {f.name for f in fields(Args) if f.name not in given and getattr(args, f.name) == f.default}
     task = {k: v for k, v in TASK_SETTINGS.get(args.env_id, {}).get(backend, {}).items() if k in unset}
-    values = {k: v for k, v in defaults.items() if getattr(args, k) is None} | task
+    values = {k: v for k, v in defaults.items() if k in unset or getattr(args, k) is None} | task
     preset = [f"{k}={v}" for k, v in values.items() if k not in task]
     args = replace(args, **values)
-    if backend == "cpu" and args.capture_video and "capture_video" not in given:
-        args.capture_video = False  # lavapipe renders ~0.1 s a frame: eval videos would take most of a CPU run
-        preset.append("capture_video=False")
     counts = ("num_envs", "num_eval_envs", "env_workers", "num_steps", "num_eval_steps", "num_minibatches",
               "update_epochs", "eval_freq")  # env_workers may stay None: one per core
     checks = [(counts, lambda v: v is None or v >= 1, "at least 1"),
