@@ -1444,12 +1444,13 @@ RANKS = Ranks()
 
 # ------------------------------------------------------------------------------------------------------------- Signals
 STOP_SIGNALS = (signal.SIGINT, signal.SIGTERM)  # stop after the iteration: Ctrl-C, kill, Slurm's preemption notice
+REPEAT_AFTER_S = 1.0  # sooner, a second signal is the first one twice: `timeout` signals the process, then its group
 
 
 @dataclass
 class StopSignals:
     """The first SIGINT/SIGTERM asks to stop at the next safe point (`until`: the end of an iteration, or once the envs
-    are built); a second one raises KeyboardInterrupt at once."""
+    are built); a second one, REPEAT_AFTER_S or more later, raises KeyboardInterrupt at once."""
 
     until: str = "after this iteration"
 
@@ -1459,10 +1460,11 @@ class StopSignals:
         return self
 
     def _handle(self, signum, frame):
-        if self.signum is not None:
+        if self.signum is None:
+            self.signum, self.since = signum, time.monotonic()
+            print(f"\n{signal.Signals(signum).name}: stopping {self.until} (send it again to stop at once)", flush=True)
+        elif time.monotonic() - self.since >= REPEAT_AFTER_S:
             raise KeyboardInterrupt
-        self.signum = signum
-        print(f"\n{signal.Signals(signum).name}: stopping {self.until} (send it again to stop at once)", flush=True)
 
     def __exit__(self, *exc):
         for sig, handler in self.previous.items():
