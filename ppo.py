@@ -610,7 +610,8 @@ TASK_SETTINGS = {
     "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
     "PushT-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, gamma=0.99, reward_scale=0.1, total_timesteps=25_000_000)),
     "PegInsertionSide-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=250_000_000)),
-    "RollBall-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=80, gamma=0.95, total_timesteps=20_000_000)),
+    "RollBall-v1": dict(cpu=dict(num_steps=80, gamma=0.95),
+                        gpu=dict(UPSTREAM_GPU, num_steps=80, gamma=0.95, total_timesteps=20_000_000)),
     "TwoRobotPickCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=20_000_000)),
 }
 MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
