@@ -601,6 +601,7 @@ CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_c
 # tasks on CPU"). GPU: upstream's examples.sh (PushCube-v1, PushT-v1's reward scale: its baselines.sh), not run here.
 UPSTREAM_GPU = dict(num_envs=1024, update_epochs=8)
 CARTPOLE = dict(num_steps=250, gamma=0.99, gae_lambda=0.95)  # upstream's, for a 1,000-step balance
+ROLL_BALL = dict(num_steps=80, gamma=0.95)  # upstream's; its episodes are 80 steps
 TASK_SETTINGS = {
     "PushCube-v1": dict(gpu=dict(num_envs=2048, update_epochs=8, num_steps=20)),
     "PickCube-v1": dict(gpu=UPSTREAM_GPU),
@@ -610,8 +611,7 @@ TASK_SETTINGS = {
     "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
     "PushT-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, gamma=0.99, reward_scale=0.1, total_timesteps=25_000_000)),
     "PegInsertionSide-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=250_000_000)),
-    "RollBall-v1": dict(cpu=dict(num_steps=80, gamma=0.95),
-                        gpu=dict(UPSTREAM_GPU, num_steps=80, gamma=0.95, total_timesteps=20_000_000)),
+    "RollBall-v1": dict(cpu=ROLL_BALL, gpu=dict(UPSTREAM_GPU, **ROLL_BALL, total_timesteps=20_000_000)),
     "TwoRobotPickCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=20_000_000)),
 }
 MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
