@@ -391,7 +391,6 @@ def test_ctrl_c_while_the_env_workers_start_stops_the_run(tmp_path):
         live.kill_all()
 
 
-# ---------------------------------------------------------------------------------------------------------- 2. resume
 def test_a_signal_delivered_twice_at_once_asks_for_one_stop_and_a_later_one_stops_at_once(capsys):
     """`timeout -s INT` signals the process and then its process group: one SIGINT, arriving twice within microseconds,
     which once lost a 20-minute run's last checkpoint to "stopped at once"."""
@@ -408,6 +407,7 @@ def test_a_signal_delivered_twice_at_once_asks_for_one_stop_and_a_later_one_stop
     assert capsys.readouterr().out.count("SIGINT: stopping after this iteration") == 1
 
 
+# ---------------------------------------------------------------------------------------------------------- 2. resume
 def test_resume_continues_in_the_same_run_directory(interrupted_b, resumed_b):
     result, _ = resumed_b
     assert "Traceback" not in result.stderr, result.describe()
