@@ -234,10 +234,10 @@ class EpisodeStats:
         return {k: float(v) / n for k, v in self.sums.items()} if n else {}
 
 
-def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, bounds, device):
+def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, device):
     """Steps the envs (in this process, with ManiSkillVectorEnv's outputs) num_steps times; returns the state to go on
     from, the episode stats and the seconds spent stepping. Values and log-probabilities come after, in one batch."""
-    stats, step_time = EpisodeStats(), 0.0
+    stats, step_time, bounds = EpisodeStats(), 0.0, action_bounds(envs, device)
     buf.final_values.zero_()
     for step in range(args.num_steps):
         buf.obs[step], buf.dones[step] = next_obs, next_done
@@ -498,7 +498,9 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 def main(argv: Optional[list[str]] = None):
     import tyro
     argv = sys.argv[1:] if argv is None else argv
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `ppo.py --help | head` ends quietly, as a Unix tool does
     args = tyro.cli(Args, args=argv)
+    signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # Python's own: a dead env worker's pipe raises, not kills
     # ManiSkill's trajectory writer imports GitPython, which refuses to import on a machine without a git executable
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     given = flags_given(argv)
@@ -936,8 +938,7 @@ class LocalEnvs:
         return self.envs.reset(seed=seed)[0].to(self.device)  # env i: seed + i
 
     def rollout(self, agent, buf, next_obs, next_done, args: Args):
-        bounds = action_bounds(self, self.device)
-        return collect_rollout(agent, self.envs, buf, next_obs, next_done, args, bounds, self.device)
+        return collect_rollout(agent, self.envs, buf, next_obs, next_done, args, self.device)
 
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
         return evaluate(agent, self.envs, num_eval_steps, self.device, seed)
@@ -1324,11 +1325,9 @@ class Logger(contextlib.AbstractContextManager):
             self.write("add_scalar", f"{prefix}/{k}", v, step)
 
     def __exit__(self, exc_type, *_):
-        if exc_type is None:
+        # on the way out of a failure, the first error is the one to report
+        with contextlib.suppress(WriteError) if exc_type else contextlib.nullcontext():
             self.write("close")
-        else:  # on the way out of a failure, the first error is the one to report
-            with contextlib.suppress(WriteError):
-                self.write("close")
 
 
 def quiet_write_errors(hook_args):

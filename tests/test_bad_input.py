@@ -1,11 +1,15 @@
 """User mistakes end in a one-line `error: ...` on stderr, a non-zero exit and no traceback; cheap ones fail fast."""
 
+import os
 import shutil
+import signal
+import subprocess
+import sys
 from pathlib import Path
 
 import pytest
 
-from conftest import assert_user_error, run_ppo
+from conftest import PPO_PATH, assert_user_error, run_ppo
 
 TINY = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-steps", "50", "--num-minibatches", "2",
         "--num-eval-envs", "1", "--no-capture-video"]
@@ -59,6 +63,21 @@ def test_cheap_validation_fails_before_maniskill_is_loaded(tmp_path, case):
     assert "torch" in mods, "importtime output was not captured; the fail-fast check below would be vacuous"
     assert not {m for m in mods if m.startswith(("mani_skill", "sapien"))}, "ManiSkill was imported before failing"
     assert not (tmp_path / "runs").exists()
+
+
+def test_help_into_a_pipe_whose_reader_left_ends_quietly(tmp_path):
+    """`ppo.py --help | head`: once head has its lines, the help's next write ends ppo.py as SIGPIPE ends a Unix
+    tool, with no BrokenPipeError traceback from tyro. The reader here leaves before the first write."""
+    read_end, write_end = os.pipe()
+    os.close(read_end)
+    with open(tmp_path / "stderr", "w+") as stderr:
+        proc = subprocess.run([sys.executable, str(PPO_PATH), "--help"], stdout=write_end, stderr=stderr,
+                              stdin=subprocess.DEVNULL, timeout=120)
+        os.close(write_end)
+        stderr.seek(0)
+        err = stderr.read()
+    assert proc.returncode == -signal.SIGPIPE, f"rc={proc.returncode}\n{err}"
+    assert "Traceback" not in err and "BrokenPipeError" not in err, err
 
 
 # ------------------------------------------------------------------------------------------------------- env id / mode

@@ -52,9 +52,8 @@ def rollout():
     agent.eval()
     args = SimpleNamespace(num_steps=7, reward_scale=0.5, bootstrap_at_done="always")
     buf = ppo.Rollout.empty(args.num_steps, envs.num_envs, (OBS_DIM,), (ACT_DIM,), "cpu")
-    bounds = ppo.action_bounds(envs, "cpu")
     next_obs, next_done = envs.reset(), torch.zeros(envs.num_envs)
-    out = ppo.collect_rollout(agent, envs, buf, next_obs, next_done, args, bounds, "cpu")
+    out = ppo.collect_rollout(agent, envs, buf, next_obs, next_done, args, "cpu")
     return SimpleNamespace(envs=envs, agent=agent, args=args, buf=buf, out=out)
 
 
