@@ -621,10 +621,11 @@ CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measur
 
 
 def fail(message: str, every_rank: bool = False):
-    """Stop with a one-line error for a user mistake: no traceback. Under torchrun every rank finds the same mistake and
-    the main rank alone says it, unless the error is this rank's own."""
+    """Stop with a one-line error, no traceback; under torchrun the main rank alone says a mistake every rank finds."""
     if RANKS.main or every_rank:  # printed now: under torchrun a SIGTERM may end the process while it closes
         print(f"error: {RANKS.tag if every_rank else ''}{message}", file=sys.stderr, flush=True)
+    else:  # torchrun stops every rank once one exits: leaving first could stop the main rank before it says why
+        time.sleep(10)
     sys.exit(1)
 
 
