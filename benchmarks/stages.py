@@ -25,8 +25,8 @@ def make_env(env_id: str, control_mode=None):
 
 def run_episodes(agent, env, episodes: int, seed: int) -> list[dict[str, torch.Tensor]]:
     """Full episodes (the time limit) of the deterministic policy, episode i reset with seed + i; for each, per step:
-    every boolean entry of the task's info, "joint_speeds" (|velocity| of each robot joint after the step) and
-    "actions" (as the env received them, clipped to the bounds)."""
+    every boolean and scalar float entry of the task's info, "joint_speeds" (|velocity| of each robot joint after the
+    step) and "actions" (as the env received them, clipped to the bounds)."""
     from mani_skill.utils.gym_utils import find_max_episode_steps_value
 
     bounds, horizon = ppo.action_bounds(env.unwrapped, "cpu"), find_max_episode_steps_value(env)
@@ -38,7 +38,8 @@ def run_episodes(agent, env, episodes: int, seed: int) -> list[dict[str, torch.T
             with torch.no_grad():
                 action = torch.clamp(agent.get_action(obs.float(), deterministic=True), *bounds)
             obs, _, _, _, info = env.step(action)
-            record = {k: v.view(-1)[0] for k, v in info.items() if torch.is_tensor(v) and v.dtype == torch.bool}
+            record = {k: v.view(-1)[0] for k, v in info.items() if torch.is_tensor(v) and v.numel() == 1
+                      and (v.dtype == torch.bool or v.is_floating_point())}
             record.update(joint_speeds=env.unwrapped.agent.robot.get_qvel()[0].abs(), actions=action[0])
             for key, value in record.items():
                 steps.setdefault(key, []).append(value)
@@ -49,6 +50,13 @@ def run_episodes(agent, env, episodes: int, seed: int) -> list[dict[str, torch.T
 def stage_counts(episodes: list[dict[str, torch.Tensor]]) -> dict[str, list[int]]:
     """{info entry: [steps it held in episode 0, 1, ...]} for every boolean entry of the task's info."""
     return {key: [int(e[key].sum()) for e in episodes] for key, v in episodes[0].items() if v.dtype == torch.bool}
+
+
+def float_minima(episodes: list[dict[str, torch.Tensor]]) -> dict[str, list[float]]:
+    """{info entry: [its least value in episode 0, 1, ...]} for every scalar float entry of the task's info
+    (PokeCube-v1's head_to_cube_dist and angle_diff: how near the policy came to a stage it never reached)."""
+    keys = [k for k, v in episodes[0].items() if v.dim() == 1 and v.is_floating_point()]
+    return {key: [float(e[key].min()) for e in episodes] for key in keys}
 
 
 def when_held(episodes: list[dict[str, torch.Tensor]], entry: str) -> tuple[int, torch.Tensor, torch.Tensor]:
@@ -82,6 +90,8 @@ def main(argv=None):
         for key, steps in stage_counts(episodes).items():
             print(f"  {key:18s} {' '.join(f'{s:3d}' for s in steps)}   (held in {sum(s > 0 for s in steps)} of "
                   f"{len(steps)})")
+        for key, minima in float_minima(episodes).items():
+            print(f"  {key:18s} {' '.join(f'{m:.3f}' for m in minima)}   (least in each episode)")
         if args.joints_when not in episodes[0]:
             print(f"  (no info entry {args.joints_when!r}: no joint speeds)")
             continue

@@ -1,5 +1,5 @@
-"""benchmarks/stages.py: the per-episode step counts of a task's boolean info entries, for the policy of a
-checkpoint."""
+"""benchmarks/stages.py: the per-episode step counts of a task's boolean info entries and the least values of its
+float ones, for the policy of a checkpoint."""
 
 from __future__ import annotations
 
@@ -49,6 +49,19 @@ def test_joint_speeds_are_read_at_the_steps_an_entry_held(standing_still):
     assert torch.equal(actions, torch.zeros(8))
     # the steps are picked by the entry: held nowhere, nothing to summarise
     assert stages.when_held(standing_still, "is_grasped")[0] == 0
+
+
+def test_float_entries_give_each_episode_its_least_value():
+    """PokeCube-v1 reports how far the peg's head is from the cube: standing still, it never comes near to fit."""
+    env = stages.make_env("PokeCube-v1")
+    try:
+        episodes = stages.run_episodes(StandStill(), env, episodes=1, seed=0)
+    finally:
+        env.close()
+    minima = stages.float_minima(episodes)
+    assert {"head_to_cube_dist", "angle_diff"} <= set(minima) and "is_peg_cube_fit" not in minima
+    assert minima["head_to_cube_dist"][0] == pytest.approx(float(episodes[0]["head_to_cube_dist"].min()))
+    assert minima["head_to_cube_dist"][0] > 0.025 and stages.stage_counts(episodes)["is_peg_cube_fit"] == [0]
 
 
 def test_reads_a_checkpoint_and_prints_a_line_per_entry(tmp_path, capsys):
