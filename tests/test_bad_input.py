@@ -71,9 +71,11 @@ def test_help_into_a_pipe_whose_reader_left_ends_quietly(tmp_path):
     read_end, write_end = os.pipe()
     os.close(read_end)
     with open(tmp_path / "stderr", "w+") as stderr:
-        proc = subprocess.run([sys.executable, str(PPO_PATH), "--help"], stdout=write_end, stderr=stderr,
-                              stdin=subprocess.DEVNULL, timeout=120)
-        os.close(write_end)
+        try:
+            proc = subprocess.run([sys.executable, str(PPO_PATH), "--help"], stdout=write_end, stderr=stderr,
+                                  stdin=subprocess.DEVNULL, timeout=120)
+        finally:
+            os.close(write_end)
         stderr.seek(0)
         err = stderr.read()
     assert proc.returncode == -signal.SIGPIPE, f"rc={proc.returncode}\n{err}"
