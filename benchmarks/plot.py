@@ -82,6 +82,7 @@ def grid(runs: list[Path], out: Path, until_minutes: float, title: str | None):
             ax.plot([e.step for e in series], [e.value for e in series], marker=".", label=seed_label(run))
         ax.set_title(task)
         ax.set_xlabel("env steps")
+        ax.ticklabel_format(axis="x", style="sci", scilimits=(0, 0))  # 1e6-style ticks do not overlap in a panel
         ax.set_ylabel(tag.split("/")[1])
         ax.grid(alpha=0.3)
         if tag == "eval/success_once":
