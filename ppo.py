@@ -27,7 +27,7 @@ import sys
 import threading
 import time
 import zipfile
-from collections import defaultdict
+from collections import Counter
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, Optional
@@ -219,7 +219,7 @@ class EpisodeStats:
     """Sums the episode metrics of finished episodes on the device (no sync per step); `means()` reads them once."""
 
     def __init__(self):
-        self.sums, self.count = defaultdict(float), 0
+        self.sums, self.count = Counter(), 0  # update() adds another's sums: the workers', the ranks'
 
     def add(self, infos: dict):
         if "final_info" not in infos:
@@ -553,8 +553,11 @@ def main(argv: Optional[list[str]] = None):
                 envs = make_envs(args, backend, args.num_envs // RANKS.world, device, for_eval=False,
                                  record=train_videos if args.save_train_video_freq else None)
             if RANKS.main:  # the other ranks of a torchrun job train only
+                trajectories = args.evaluate and args.save_trajectory
+                eval_dir = eval_output_dir(args) if args.evaluate else run_dir / "videos"
+                eval_videos = dict(output_dir=eval_dir, save_video=args.capture_video, save_trajectory=trajectories)
                 eval_envs = make_envs(args, backend, args.num_eval_envs, device, for_eval=True,
-                                      record=eval_recording(args, run_dir))
+                                      record=eval_videos if args.capture_video or trajectories else None)
         if stop.signum is not None:
             print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
                   f"{nothing_lost(run_dir)}", file=sys.stderr)
@@ -704,12 +707,8 @@ def check_gpu_reconfiguration(args: Args):
 def flags_given(argv: list[str]) -> set[str]:
     """The Args fields that the command line sets (--name, --name=value, --no-name), whatever the values."""
     names = {f.name for f in fields(Args)}
-    given = set()
-    for token in argv:
-        if token.startswith("--"):
-            name = token[2:].split("=")[0].replace("-", "_")
-            given.add(name[3:] if name.startswith("no_") and name[3:] in names else name)
-    return given & names
+    flags = {token[2:].split("=")[0].replace("-", "_") for token in argv if token.startswith("--")}
+    return {flag[3:] if flag.startswith("no_") and flag[3:] in names else flag for flag in flags} & names
 
 
 def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
@@ -721,9 +720,8 @@ def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
              f"--checkpoint {path}")
     names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
     saved = {"mean_l2_coef": 0.0, **ckpt["args"]}  # runs checkpointed before the penalty existed trained without it
-    args = Args(**{k: v for k, v in saved.items() if k in names})
-    for name in given & names:
-        setattr(args, name, getattr(cli, name))
+    given_values = {name: getattr(cli, name) for name in given & names}
+    args = Args(**{k: v for k, v in saved.items() if k in names} | given_values)
     args.resume, args.checkpoint = cli.resume, None
     return args
 
@@ -744,8 +742,7 @@ def check_assets(env_id: str):
             problem = None
         except Exception as e:  # offline: URLError; a bad download: OSError; from Hugging Face: its own errors
             problem = f"{needs}, and downloading them failed ({type(e).__name__}: {e}); fetch them with `{fetch}`"
-    problems = [p for p in RANKS.gather(problem) if p]  # the other ranks wait for their node's download
-    if problems:
+    if problems := [p for p in RANKS.gather(problem) if p]:  # the other ranks wait for their node's download
         fail(problems[0])
 
 
@@ -800,8 +797,7 @@ def run_directory(args: Args) -> Path:
         return Path(args.resume).parent
     started = RANKS.gather(int(time.time()))[0]  # under torchrun, rank 0's clock names the run for every rank
     run_dir = Path("runs") / (args.exp_name or f"{args.env_id}__{Path(__file__).stem}__{args.seed}__{started}")
-    earlier = latest_checkpoint(run_dir)
-    if earlier:
+    if earlier := latest_checkpoint(run_dir):
         fail(f"{run_dir} already holds a run; continue it with --resume {earlier}, or pick another --exp-name")
     if any(run_dir.glob("events.out.tfevents.*")):
         fail(f"{run_dir} already holds a run's TensorBoard logs (no checkpoint); pick another --exp-name")
@@ -830,7 +826,6 @@ def check_task(args: Args):
 # -------------------------------------------------------------------------------------------------------- Environments
 def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, record: Optional[dict] = None):
     """Training or eval envs behind one interface: in this process (LocalEnvs) or in CPU env workers (EnvWorkerPool)."""
-    from mani_skill.utils.gym_utils import find_max_episode_steps_value
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
     try:
         if backend == "gpu" or num_envs == 1:
@@ -839,7 +834,7 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
             env = make_maniskill_env(args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs,
                                      record)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
-            return LocalEnvs(envs, find_max_episode_steps_value(env), device)
+            return LocalEnvs(envs, device)
         # the other ranks of a torchrun job wait while rank 0 evaluates
         cores = len(os.sched_getaffinity(0)) if for_eval else RANKS.cores()
         max_workers = args.env_workers or cores
@@ -891,8 +886,7 @@ def cpu_env_fns(args: Args, num_envs: int, for_eval: bool, record: Optional[dict
 def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Optional[dict] = None):
     """A ManiSkill env; `record`: RecordEpisode's arguments (output_dir, save_video, save_trajectory, ...), or None."""
     import mani_skill.envs  # noqa: F401  (env worker processes register the tasks too)
-    from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper
-    from mani_skill.utils.wrappers.record import RecordEpisode
+    from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
     env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
     if isinstance(env.action_space, gym.spaces.Dict):  # two-robot tasks; RecordEpisode samples actions as one array
         env = FlattenActionSpaceWrapper(env)
@@ -929,8 +923,8 @@ class LocalEnvs:
     """Envs stepped in this process as ManiSkillVectorEnv has them (torch in and out; `final_observation`, `final_info`
     and `_final_info` at an episode's end): GPU envs, one CPU env, or a CPU env worker's share (CPUEnvs)."""
 
-    def __init__(self, envs, max_episode_steps: Optional[int], device):
-        self.envs, self.max_episode_steps, self.device = envs, max_episode_steps, device
+    def __init__(self, envs, device):
+        self.envs, self.device = envs, device
         self.num_envs = envs.num_envs
         self.single_observation_space = envs.single_observation_space
         self.single_action_space = envs.single_action_space
@@ -955,21 +949,18 @@ class LocalEnvs:
         self.envs.close()
 
 
-class CPUEnvs:
+class CPUEnvs(gym.vector.SyncVectorEnv):
     """A CPU env worker's envs (a ManiSkill instance each), stepped one after another, seen as ManiSkillVectorEnv is."""
 
     def __init__(self, env_fns):
-        self.envs = gym.vector.SyncVectorEnv(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
-        self.num_envs = len(env_fns)
-        self.single_observation_space = self.envs.single_observation_space
-        self.single_action_space = self.envs.single_action_space
+        super().__init__(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
 
     def reset(self, seed=None):
-        obs, _ = self.envs.reset(seed=seed)  # env j: seed + j
+        obs, _ = super().reset(seed=seed)  # env j: seed + j
         return torch.from_numpy(obs), {}
 
     def step(self, actions: torch.Tensor):
-        obs, reward, terminated, truncated, info = self.envs.step(actions.numpy())
+        obs, reward, terminated, truncated, info = super().step(actions.numpy())
         ended, ends = info.get("_final_info"), {}
         if ended is not None and ended.any():  # SyncVectorEnv reset them in this step: obs holds their new episodes'
             final_obs = obs.copy()
@@ -980,9 +971,6 @@ class CPUEnvs:
                         _final_info=torch.from_numpy(ended))
         return (torch.from_numpy(obs), torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(terminated),
                 torch.from_numpy(truncated), ends)
-
-    def close(self):
-        self.envs.close()
 
 
 # --------------------------------------------------------------------------------------------- The CPU env worker pool
@@ -1014,7 +1002,7 @@ class EnvWorkerPool:
         except BaseException:
             self.close()
             raise
-        self.single_observation_space, self.single_action_space, self.max_episode_steps = spaces[0]
+        self.single_observation_space, self.single_action_space = spaces[0]
 
     def reset(self, seed: int) -> torch.Tensor:
         self._send([("reset", seed + group.start) for group in self.groups])  # env i: seed + i
@@ -1031,8 +1019,7 @@ class EnvWorkerPool:
             for name, value in parts.items():
                 getattr(buf, name)[:, group] = torch.from_numpy(value)
             next_obs[group], next_done[group] = torch.from_numpy(obs), torch.from_numpy(done)
-            for k, v in sums.items():
-                stats.sums[k] += v
+            stats.sums.update(sums)
             stats.count += count
             step_times.append(step_time)
         return next_obs, next_done, stats, float(np.mean(step_times))
@@ -1066,18 +1053,17 @@ class EnvWorkerPool:
             self.pending.add(worker)
 
     def _answers(self, timeout: Optional[float] = None) -> list:
-        return [self._answer(worker, timeout or self.timeout) for worker in range(len(self.pipes))]
-
-    def _answer(self, worker: int, timeout: float):
-        pipe = self.pipes[worker]
-        try:
-            status, result = pipe.recv() if pipe.poll(timeout) else ("hung", None)
-        except (EOFError, OSError):
-            status, result = "died", None
-        if status != "ok":
-            raise self._failure(worker, result, timeout)
-        self.pending.discard(worker)
-        return result
+        timeout, answers = timeout or self.timeout, []
+        for worker, pipe in enumerate(self.pipes):
+            try:
+                status, result = pipe.recv() if pipe.poll(timeout) else ("hung", None)
+            except (EOFError, OSError):
+                status, result = "died", None
+            if status != "ok":
+                raise self._failure(worker, result, timeout)
+            self.pending.discard(worker)
+            answers.append(result)
+        return answers
 
     def _failure(self, worker: int, error: Optional[str], timeout: Optional[float] = None) -> EnvWorkerError:
         self.failed = True
@@ -1117,11 +1103,9 @@ def env_worker(pipe, env_fns: list, torch_seed: int):
     torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
     envs = None
     try:
-        from mani_skill.utils.gym_utils import find_max_episode_steps_value
-        batch = CPUEnvs(env_fns)
-        envs = LocalEnvs(batch, find_max_episode_steps_value(batch.envs.envs[0]), torch.device("cpu"))
+        envs = LocalEnvs(CPUEnvs(env_fns), torch.device("cpu"))
         agent = Agent(envs)  # the copy of the policy, made once: making it draws from the RNG
-        pipe.send(("ok", (envs.single_observation_space, envs.single_action_space, envs.max_episode_steps)))
+        pipe.send(("ok", (envs.single_observation_space, envs.single_action_space)))
         while (message := pipe.recv())[0] != "close":
             pipe.send(("ok", answer(envs, agent, *message)))
     except Exception as e:  # EOFError included: the trainer is gone
@@ -1160,13 +1144,12 @@ def policy_state(agent) -> dict[str, np.ndarray]:
 def start_fork_server():
     """Starts multiprocessing's fork server with ManiSkill imported (each env worker is forked from it, not importing it
     again), and it and the resource tracker with SIGINT and SIGTERM ignored: the trainer stops them and the workers."""
-    import multiprocessing.forkserver
-    import multiprocessing.resource_tracker
-    multiprocessing.set_forkserver_preload(["__main__", "mani_skill.envs"])
+    from multiprocessing import forkserver, resource_tracker
+    mp.set_forkserver_preload(["__main__", "mani_skill.envs"])
     previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in STOP_SIGNALS}
     try:
-        multiprocessing.resource_tracker.ensure_running()
-        multiprocessing.forkserver.ensure_running()
+        resource_tracker.ensure_running()
+        forkserver.ensure_running()
     finally:
         for signum, handler in previous.items():
             signal.signal(signum, handler)
@@ -1182,9 +1165,8 @@ def rng_state() -> dict:
 
 def set_rng_state(state: dict):
     torch.set_rng_state(state["torch"].cpu())
-    if torch.cuda.is_available():  # the states of the GPUs that are still visible
-        for device, cuda_state in enumerate(state["cuda"][:torch.cuda.device_count()]):
-            torch.cuda.set_rng_state(cuda_state.cpu(), device)
+    for device, cuda_state in enumerate(state["cuda"][:torch.cuda.device_count()]):  # the GPUs still visible
+        torch.cuda.set_rng_state(cuda_state.cpu(), device)
     name, keys, *rest = state["numpy"]
     np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
     random.setstate((state["python"][0], tuple(state["python"][1]), state["python"][2]))
@@ -1273,22 +1255,12 @@ def eval_output_dir(args: Args) -> Path:
     return Path(args.checkpoint).parent / "test_videos"
 
 
-def eval_recording(args: Args, run_dir: Optional[Path]) -> Optional[dict]:
-    """What RecordEpisode saves of the evaluation: into the run's videos/, or test_videos/ (+ trajectories)"""
-    trajectory = args.evaluate and args.save_trajectory
-    if not (args.capture_video or trajectory):
-        return None
-    out = eval_output_dir(args) if args.evaluate else run_dir / "videos"
-    return dict(output_dir=out, save_video=args.capture_video, save_trajectory=trajectory)
-
-
 def merge_env_trajectories(out: Path):
     """On CPU each eval env records its trajectory into out/env{i}: ManiSkill's tool merges them into out/."""
     from mani_skill.trajectory.merge_trajectory import merge_trajectories
     parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
-    if not parts:
-        return
-    merge_trajectories(str(out / "trajectory.h5"), parts)
+    if parts:  # none where the envs ran in this process: they record into out/ itself
+        merge_trajectories(str(out / "trajectory.h5"), parts)
     for part in parts:
         part.unlink()
         part.with_suffix(".json").unlink()
@@ -1424,13 +1396,10 @@ class Ranks:
 
     def agree(self, stats: "EpisodeStats", signum: Optional[int], diverged: Optional[str]):
         """Once per iteration: every rank's episode statistics, the first stop signal and divergence of any rank."""
-        if self.world == 1:
-            return stats, signum, diverged
         everyone = self.gather(({k: float(v) for k, v in stats.sums.items()}, int(stats.count), signum, diverged))
         merged = EpisodeStats()
         for sums, count, _, _ in everyone:
-            for k, v in sums.items():
-                merged.sums[k] += v
+            merged.sums.update(sums)
             merged.count += count
         signals = [s for _, _, s, _ in everyone if s is not None]
         return merged, (signals[0] if signals else None), next((d for *_, d in everyone if d), None)

@@ -46,7 +46,7 @@ def _episode(env_workers: int, steps: int):
         trace = [obs]
         for t in range(steps):
             trace += envs.raw_step(actions[t])
-        return trace, envs.max_episode_steps, envs.single_observation_space
+        return trace, envs.single_observation_space
     finally:
         envs.close()
 
@@ -55,9 +55,9 @@ def test_batched_env_workers_match_one_process_per_env():
     """The whole first episode (PushCube-v1's 50 steps, ending in truncation) is identical whether 4 envs run in 4
     processes or 2 processes of 2: observations, rewards, terminations and truncations. (The next episodes' initial
     states are not: unseeded resets draw from each worker process's torch RNG.)"""
-    one_each, horizon, space = _episode(env_workers=4, steps=50)
-    batched, _, space_batched = _episode(env_workers=2, steps=50)
-    assert horizon == 50 and space == space_batched and space.shape == one_each[0].shape[1:]
+    one_each, space = _episode(env_workers=4, steps=50)
+    batched, space_batched = _episode(env_workers=2, steps=50)
+    assert space == space_batched and space.shape == one_each[0].shape[1:]
     next_initial = -4  # the observation returned by the 50th step: the auto-reset's
     for i, (a, b) in enumerate(zip(one_each, batched, strict=True)):
         assert torch.equal(a, b) or i == len(batched) + next_initial, i
@@ -189,7 +189,7 @@ def test_evaluation_in_the_workers_matches_the_same_envs_in_process():
         in_workers = eval_envs.evaluate(agent, args.num_eval_steps, seed=3)
     finally:
         eval_envs.close()
-    local = ppo.LocalEnvs(ppo.CPUEnvs(ppo.cpu_env_fns(args, 4, for_eval=True)), 50, torch.device("cpu"))
+    local = ppo.LocalEnvs(ppo.CPUEnvs(ppo.cpu_env_fns(args, 4, for_eval=True)), torch.device("cpu"))
     try:
         expected = local.evaluate(agent, args.num_eval_steps, seed=3)
     finally:
