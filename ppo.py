@@ -137,6 +137,8 @@ class Args:
     """use the finite-horizon GAE of the GAE paper's eq. 16, normalised by the sum of the lambda powers"""
     bootstrap_at_done: Literal["always", "truncated"] = "always"
     """bootstrap with V(final observation) at every episode end (upstream's choice), or only at truncations"""
+    norm_obs: bool = False
+    """feed the networks observations normalised by the running mean and variance of all rollouts (some tasks do)"""
 
     batch_size: int = 0
     """(computed) num_envs * num_steps"""
@@ -165,34 +167,62 @@ def mlp(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
     )
 
 
+class ObsNorm(nn.Module):
+    """Observations less their running mean, over their running standard deviation, clipped to +-10: positions that
+    vary by centimetres come to matter as much as joint angles. Frozen between updates (see `update`)."""
+
+    def __init__(self, obs_dim: int):
+        super().__init__()
+        self.register_buffer("mean", torch.zeros(obs_dim))
+        self.register_buffer("var", torch.ones(obs_dim))
+        self.register_buffer("count", torch.zeros(()))
+
+    def forward(self, x):
+        return torch.clamp((x - self.mean) / torch.sqrt(self.var + 1e-6), -10, 10)
+
+    @torch.no_grad()
+    def update(self, x):
+        """Merges in a rollout's observations (every rank's); called after its update, which saw what it did."""
+        mean = RANKS.mean(x.mean(0))
+        var = RANKS.mean(x.var(0, unbiased=False) + (x.mean(0) - mean) ** 2)
+        n = x.shape[0] * RANKS.world
+        if self.count > 0:  # Chan et al.'s parallel variance: the statistics so far and the new batch's
+            total = self.count + n
+            delta = mean - self.mean
+            mean = self.mean + delta * n / total
+            var = (self.var * self.count + var * n + delta**2 * self.count * n / total) / total
+        self.mean, self.var, self.count = mean, var, self.count + n
+
+
 class Agent(nn.Module):
     """Separate actor and critic MLPs; a Gaussian policy with a state-independent log-std."""
 
-    def __init__(self, envs):
+    def __init__(self, envs, norm_obs: bool = False):
         super().__init__()
         obs_dim = int(np.prod(envs.single_observation_space.shape))
         act_dim = int(np.prod(envs.single_action_space.shape))
         self.critic = mlp(obs_dim, 1, out_std=1.0)  # upstream leaves sqrt(2) here; the architecture says 1.0
         self.actor_mean = mlp(obs_dim, act_dim, out_std=0.01 * np.sqrt(2))
         self.actor_logstd = nn.Parameter(torch.ones(1, act_dim) * -0.5)
+        self.obs_norm = ObsNorm(obs_dim) if norm_obs else nn.Identity()  # Identity: upstream's weights, as they are
 
     def get_value(self, x) -> torch.Tensor:
-        return self.critic(x)
+        return self.critic(self.obs_norm(x))
 
     def distribution(self, x) -> Normal:
-        action_mean = self.actor_mean(x)
+        action_mean = self.actor_mean(self.obs_norm(x))
         return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
 
     def get_action(self, x, deterministic=False) -> torch.Tensor:
         if deterministic:
-            return self.actor_mean(x)
+            return self.actor_mean(self.obs_norm(x))
         return self.distribution(x).sample()
 
     def get_action_and_value(self, x, action=None):
         probs = self.distribution(x)
         if action is None:
             action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(x)
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.get_value(x)
 
 
 # ------------------------------------------------------------------------------------------------------------- Rollout
@@ -377,7 +407,7 @@ def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[s
 
 # ------------------------------------------------------------------------------------------------------------ Training
 def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
-    agent = Agent(envs).to(device)
+    agent = Agent(envs, args.norm_obs).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
     completed, global_step = 0, 0  # completed iterations, and their env steps
     if ckpt is not None:  # --checkpoint: the weights only, for a new run with a fresh optimizer
@@ -464,6 +494,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 torch.set_num_threads(update_threads)
                 losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
                 torch.set_num_threads(rollout_threads)
+                if args.norm_obs:
+                    agent.obs_norm.update(buf.obs.flatten(0, 1))
                 update_time = time.time() - update_start
                 if eval_envs is not None:  # an idle eval worker's death would show only at the next evaluation
                     eval_envs.check_workers()
@@ -504,9 +536,8 @@ def main(argv: Optional[list[str]] = None):
     # ManiSkill's trajectory writer imports GitPython, which refuses to import on a machine without a git executable
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
     given = flags_given(argv)
-    ckpt = None
+    ckpt = load_checkpoint(args.resume) if args.resume else None
     if args.resume:
-        ckpt = load_checkpoint(args.resume)
         args = resumed_args(args, given, ckpt, args.resume)
         given = {f.name for f in fields(Args)}  # the run's presets were applied when it started
     args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
@@ -581,7 +612,7 @@ def main(argv: Optional[list[str]] = None):
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     """--evaluate: the checkpoint's policy on the eval envs; metrics to stdout and JSON, trajectories to test_videos/"""
-    agent = Agent(eval_envs).to(device)
+    agent = Agent(eval_envs, args.norm_obs).to(device)
     load_agent(agent, ckpt, args.checkpoint, eval_envs)
     metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed)
     print(json.dumps(metrics, indent=2))
@@ -610,7 +641,8 @@ ROLL_BALL = dict(num_steps=80, gamma=0.95)  # upstream's; its episodes are 80 st
 TASK_SETTINGS = {
     "PushCube-v1": dict(gpu=dict(num_envs=2048, update_epochs=8, num_steps=20)),
     "PickCube-v1": dict(gpu=UPSTREAM_GPU),
-    "PokeCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
+    "PokeCube-v1": dict(cpu=dict(norm_obs=True),
+                        gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
     "MS-CartpoleBalance-v1": dict(cpu=CARTPOLE,
                                   gpu=dict(UPSTREAM_GPU, **CARTPOLE, total_timesteps=4_000_000, eval_freq=5)),
     "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
@@ -836,8 +868,7 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
             return LocalEnvs(envs, device)
         # the other ranks of a torchrun job wait while rank 0 evaluates
-        cores = len(os.sched_getaffinity(0)) if for_eval else RANKS.cores()
-        max_workers = args.env_workers or cores
+        max_workers = args.env_workers or (len(os.sched_getaffinity(0)) if for_eval else RANKS.cores())
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
             print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
@@ -847,7 +878,7 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         torch_seeds = [int(np.random.SeedSequence([args.seed, for_eval, first + w]).generate_state(1)[0])
                        for w in range(workers)]
         return EnvWorkerPool(cpu_env_fns(args, num_envs, for_eval, record), torch_seeds, args.env_worker_timeout,
-                             name="CPU eval env worker" if for_eval else "CPU env worker")
+                             name="CPU eval env worker" if for_eval else "CPU env worker", norm_obs=args.norm_obs)
     except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
@@ -982,16 +1013,16 @@ class EnvWorkerPool:
     """CPU envs in worker processes, one per core, each running the rollouts and evaluations of its share with the
     policy sent each time (nothing crosses the pipes per step); a worker that dies, hangs or raises: EnvWorkerError."""
 
-    def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float, name: str = "CPU env worker"):
+    def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float, name: str, norm_obs: bool):
         start_fork_server()
         context = mp.get_context("forkserver")
         per_worker = len(env_fns) // len(torch_seeds)
         self.groups = [slice(w * per_worker, (w + 1) * per_worker) for w in range(len(torch_seeds))]
         self.num_envs, self.timeout, self.name, self.failed = len(env_fns), timeout, name, False
         self.pipes, self.processes = [], []
-        for group, torch_seed in zip(self.groups, torch_seeds):
+        for group, seed in zip(self.groups, torch_seeds):
             pipe, child_pipe = context.Pipe()
-            process = context.Process(target=env_worker, args=(child_pipe, env_fns[group], torch_seed), daemon=True)
+            process = context.Process(target=env_worker, args=(child_pipe, env_fns[group], seed, norm_obs), daemon=True)
             process.start()
             child_pipe.close()
             self.pipes.append(pipe)
@@ -1093,7 +1124,7 @@ class EnvWorkerPool:
         self.pipes, self.processes = [], []
 
 
-def env_worker(pipe, env_fns: list, torch_seed: int):
+def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     """A CPU env worker: builds its envs, sends their spaces, answers commands with ("ok", numpy arrays) until "close";
     on an exception it answers ("error", what was raised) and exits."""
     for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops the workers
@@ -1104,7 +1135,7 @@ def env_worker(pipe, env_fns: list, torch_seed: int):
     envs = None
     try:
         envs = LocalEnvs(CPUEnvs(env_fns), torch.device("cpu"))
-        agent = Agent(envs)  # the copy of the policy, made once: making it draws from the RNG
+        agent = Agent(envs, norm_obs)  # the copy of the policy, made once: making it draws from the RNG
         pipe.send(("ok", (envs.single_observation_space, envs.single_action_space)))
         while (message := pipe.recv())[0] != "close":
             pipe.send(("ok", answer(envs, agent, *message)))
@@ -1241,8 +1272,8 @@ def load_agent(agent, ckpt: dict, path: str, envs):
         agent.load_state_dict(ckpt["agent"])
     except (RuntimeError, KeyError) as e:
         detail = "; ".join(line.strip() for line in str(e).splitlines()[1:3]) or str(e)
-        fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode it was trained "
-             "with")
+        fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode/--norm-obs it "
+             "was trained with")
 
 
 def latest_checkpoint(run_dir: Path) -> Optional[Path]:

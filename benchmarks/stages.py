@@ -83,8 +83,9 @@ def main(argv=None):
     env = make_env(args.env_id, args.control_mode)
     print(f"{args.env_id}: the steps of each episode at which each info entry held")
     for path in args.checkpoints:
-        agent = ppo.Agent(env.unwrapped)
-        ppo.load_agent(agent, ppo.load_checkpoint(path), path, env.unwrapped)
+        ckpt = ppo.load_checkpoint(path)
+        agent = ppo.Agent(env.unwrapped, norm_obs="obs_norm.mean" in ckpt["agent"])
+        ppo.load_agent(agent, ckpt, path, env.unwrapped)
         print(path)
         episodes = run_episodes(agent, env, args.episodes, args.seed)
         for key, steps in stage_counts(episodes).items():

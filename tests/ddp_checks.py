@@ -3,6 +3,7 @@ rank and writes what this rank ended with to OUT_DIR/rank{RANK}.pt:
   update      ppo_update on this rank's share of the envs of one fixed batch (test_distributed.py's fixed_batch):
               this rank's parameters and optimizer step count
   same_start  an Agent from a seed of this rank's own, then RANKS.start_alike: its parameters
+  obs_norm    ObsNorm.update with this rank's own batches (test_distributed.py's obs_batches): its statistics
   run_dir     run_directory of a run with no --exp-name, with this rank's clock set 1,000 s after rank 0's: its name
 """
 
@@ -16,7 +17,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import ppo  # noqa: E402
-from test_distributed import fixed_batch, update  # noqa: E402
+from test_distributed import fixed_batch, obs_batches, update  # noqa: E402
 
 
 def main():
@@ -35,6 +36,11 @@ def main():
         agent = ppo.Agent(agent_spaces())
         ppo.RANKS.start_alike(agent)
         result = dict(params=torch.nn.utils.parameters_to_vector(agent.parameters()).detach())
+    elif check == "obs_norm":
+        norm = ppo.ObsNorm(3)
+        for batch in obs_batches()[rank]:
+            norm.update(batch)
+        result = dict(norm.state_dict())
     elif check == "run_dir":
         now = time.time() + 1000 * rank
         time.time = lambda: now

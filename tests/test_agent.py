@@ -154,6 +154,43 @@ def test_logprob_gradients_reach_actor_and_logstd_only():
     assert all(p.grad is None for p in agent.critic.parameters())
 
 
+def test_default_agent_holds_upstreams_weights_only():
+    """Upstream's checkpoints (bare state_dicts) load as they are: normalisation adds its buffers only when asked."""
+    upstream = {"actor_logstd"} | {f"{net}.{i}.{p}" for net in ("critic", "actor_mean") for i in (0, 2, 4, 6)
+                                   for p in ("weight", "bias")}
+    assert set(ppo.Agent(fake_envs()).state_dict()) == upstream
+    assert set(ppo.Agent(fake_envs(), norm_obs=True).state_dict()) == upstream | {
+        "obs_norm.mean", "obs_norm.var", "obs_norm.count"}
+
+
+def test_obs_norm_holds_the_mean_and_variance_of_every_batch_so_far():
+    torch.manual_seed(4)
+    norm = ppo.ObsNorm(OBS_DIM)
+    batches = [torch.randn(n, OBS_DIM) * torch.linspace(0.01, 3, OBS_DIM) + shift for n, shift in
+               ((50, 0.0), (200, 2.0), (30, -5.0))]  # batches of other sizes, scales and means
+    for batch in batches:
+        norm.update(batch)
+    seen = torch.cat(batches).double()
+    assert int(norm.count) == len(seen)
+    torch.testing.assert_close(norm.mean.double(), seen.mean(0), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(norm.var.double(), seen.var(0, unbiased=False), rtol=1e-4, atol=1e-6)
+
+
+def test_both_networks_see_the_normalised_observations_clipped():
+    torch.manual_seed(5)
+    agent = ppo.Agent(fake_envs(), norm_obs=True)
+    agent.obs_norm.update(torch.randn(100, OBS_DIM) * 0.05 + 1.0)  # centimetre-scale spread around 1
+    x = torch.randn(6, OBS_DIM) * 0.05 + 1.0
+    x[0, 0] = 100.0  # an outlier: 2,000 standard deviations out
+    seen = (x - agent.obs_norm.mean) / torch.sqrt(agent.obs_norm.var + 1e-6)
+    assert seen.abs()[1:].max() > 1 and seen[0, 0] > 10
+    seen = seen.clamp(-10, 10)
+    with torch.no_grad():
+        _, _, _, value = agent.get_action_and_value(x)
+        torch.testing.assert_close(value, agent.critic(seen), rtol=0, atol=1e-6)
+        torch.testing.assert_close(agent.get_action(x, deterministic=True), agent.actor_mean(seen), rtol=0, atol=1e-6)
+
+
 def test_import_has_no_side_effects(tmp_path):
     """`import ppo` must not parse sys.argv, import ManiSkill or build envs, nor write runs/."""
     code = ("import sys; import ppo; "

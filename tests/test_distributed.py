@@ -103,6 +103,21 @@ def test_every_rank_starts_from_rank_0s_parameters(tmp_path):
     assert (ranks[1]["params"] - own[1]).abs().max() > 0.1
 
 
+def obs_batches() -> list[list[torch.Tensor]]:
+    """Two updates' observations for each of 2 ranks, of unlike means and spreads."""
+    gen = torch.Generator().manual_seed(6)
+    return [[torch.randn(40, 3, generator=gen) * (1 + 3 * r) + 2 * u - r for u in range(2)] for r in range(2)]
+
+
+def test_every_rank_normalises_by_the_statistics_of_all_the_ranks_observations(tmp_path):
+    ranks = two_rank_check(tmp_path, "obs_norm")
+    assert all(torch.equal(ranks[0][k], ranks[1][k]) for k in ("mean", "var", "count"))
+    seen = torch.cat([batch for batches in obs_batches() for batch in batches]).double()
+    assert int(ranks[0]["count"]) == len(seen)
+    torch.testing.assert_close(ranks[0]["mean"].double(), seen.mean(0), rtol=1e-5, atol=1e-5)
+    torch.testing.assert_close(ranks[0]["var"].double(), seen.var(0, unbiased=False), rtol=1e-4, atol=1e-5)
+
+
 def test_every_rank_names_a_new_run_with_rank_0s_time(tmp_path):
     ranks = two_rank_check(tmp_path, "run_dir")  # rank 1's clock runs 1,000 s ahead of rank 0's
     assert ranks[0]["name"] == ranks[1]["name"], ranks

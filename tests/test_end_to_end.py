@@ -9,7 +9,7 @@ import math
 import pytest
 import torch
 
-from conftest import read_scalars, run_ppo
+from conftest import MULTI, _train, assert_user_error, read_scalars, run_ppo
 
 REQUIRED_TAGS = ["eval/success_once", "eval/return", "losses/value_loss", "losses/policy_loss", "losses/approx_kl",
                  "charts/SPS", "train/return"]
@@ -108,6 +108,19 @@ def test_checkpoint_loads_into_a_fresh_agent(trained_multi):
     agent = ppo.Agent(envs)
     ppo.load_agent(agent, ckpt, "final_ckpt.pt", envs)
     torch.testing.assert_close(agent.actor_logstd.detach(), ckpt["agent"]["actor_logstd"], rtol=0, atol=0)
+
+
+def test_norm_obs_learns_its_statistics_and_evaluates_only_with_them(tmp_path_factory):
+    run = _train(tmp_path_factory, "norm_obs", MULTI + ["--norm-obs"])  # in env workers: they normalise too
+    first, final = (torch.load(run.run_dir / name, weights_only=True)["agent"] for name in ("ckpt_1.pt", "final_ckpt.pt"))
+    assert int(first["obs_norm.count"]) == 0 and int(final["obs_norm.count"]) == 400  # after each update
+    assert final["obs_norm.mean"].abs().max() > 0 and not torch.equal(final["obs_norm.var"], first["obs_norm.var"])
+    rel = (run.run_dir / "final_ckpt.pt").relative_to(run.result.cwd)
+    evaluate = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--evaluate", "--checkpoint", str(rel),
+                "--num-eval-envs", "1", "--no-capture-video", "--no-save-trajectory"]
+    assert_user_error(run_ppo(evaluate, run.result.cwd, timeout=180), "does not fit", "--norm-obs")
+    result = run_ppo(evaluate + ["--norm-obs"], run.result.cwd, timeout=180)
+    assert result.returncode == 0, result.describe()
 
 
 @pytest.fixture(scope="module")
