@@ -183,9 +183,9 @@ class ObsNorm(nn.Module):
     @torch.no_grad()
     def update(self, x):
         """Merges in a rollout's observations (every rank's); called after its update, which saw what it did."""
-        mean = RANKS.mean(x.mean(0))
-        var = RANKS.mean(x.var(0, unbiased=False) + (x.mean(0) - mean) ** 2)
-        n = x.shape[0] * RANKS.world
+        batch_mean, n = x.mean(0), x.shape[0] * RANKS.world
+        mean = RANKS.mean(batch_mean)
+        var = RANKS.mean(x.var(0, unbiased=False) + (batch_mean - mean) ** 2)
         if self.count > 0:  # Chan et al.'s parallel variance: the statistics so far and the new batch's
             total = self.count + n
             delta = mean - self.mean
