@@ -394,9 +394,8 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
 # ---------------------------------------------------------------------------------------------------------- Evaluation
 def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[str, float]:
     """The deterministic policy (the Gaussian's mean), num_eval_steps from a seeded reset: finished episodes' means."""
-    bounds = action_bounds(eval_envs, device)
+    stats, bounds = EpisodeStats(), action_bounds(eval_envs, device)
     obs, _ = eval_envs.reset(seed=seed)
-    stats = EpisodeStats()
     for _ in range(num_eval_steps):
         with torch.no_grad():
             action = agent.get_action(obs.to(device), deterministic=True)
@@ -643,6 +642,7 @@ TASK_SETTINGS = {
     "PickCube-v1": dict(gpu=UPSTREAM_GPU),
     "PokeCube-v1": dict(cpu=dict(norm_obs=True),
                         gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
+    "LiftPegUpright-v1": dict(cpu=dict(norm_obs=True)),
     "MS-CartpoleBalance-v1": dict(cpu=CARTPOLE,
                                   gpu=dict(UPSTREAM_GPU, **CARTPOLE, total_timesteps=4_000_000, eval_freq=5)),
     "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
