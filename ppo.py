@@ -121,6 +121,8 @@ class Args:
     mean_l2_coef: Optional[float] = None
     """coefficient of a penalty on the policy's squared mean, pulling actions toward "hold still" under a delta
     controller, so that joints the reward cannot see stop drifting (default: 0 on GPU, 0.01 on CPU)"""
+    mean_l2_growth: float = 0.0
+    """how much --mean-l2-coef grows per million env steps: a pull that stills the arm at the goal slows it early"""
     vf_coef: float = 0.5
     """coefficient of the value loss"""
     max_grad_norm: float = 0.5
@@ -252,8 +254,6 @@ class EpisodeStats:
         self.sums, self.count = Counter(), 0  # update() adds another's sums: the workers', the ranks'
 
     def add(self, infos: dict):
-        if "final_info" not in infos:
-            return
         done = infos["_final_info"]
         for k, v in infos["final_info"]["episode"].items():
             self.sums[k] = self.sums[k] + (v.float() * done).sum()
@@ -347,8 +347,7 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
 def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) -> tuple[dict, Optional[str]]:
     """update_epochs passes of shuffled minibatches, stopping before the step once approx_kl passes target_kl (under
     torchrun, over every rank's minibatch); returns the last stats and what became NaN/inf first, if anything."""
-    b_obs = buf.obs.reshape((-1,) + buf.obs.shape[2:])
-    b_actions = buf.actions.reshape((-1,) + buf.actions.shape[2:])
+    b_obs, b_actions = buf.obs.flatten(0, 1), buf.actions.flatten(0, 1)
     b_logprobs, b_values = buf.logprobs.reshape(-1), buf.values.reshape(-1)
     b_advantages, b_returns = advantages.reshape(-1), returns.reshape(-1)
     clipfracs, stats = [], {}
@@ -400,7 +399,8 @@ def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[s
         with torch.no_grad():
             action = agent.get_action(obs.to(device), deterministic=True)
         obs, _, _, _, infos = eval_envs.step(torch.clamp(action, *bounds))
-        stats.add(infos)
+        if "final_info" in infos:
+            stats.add(infos)
     return dict(stats.means(), num_episodes=int(stats.count))
 
 
@@ -491,7 +491,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
                 update_start = time.time()
                 torch.set_num_threads(update_threads)
-                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, args)
+                step_args = replace(args, mean_l2_coef=args.mean_l2_coef + args.mean_l2_growth * global_step / 1e6)
+                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, step_args)
                 torch.set_num_threads(rollout_threads)
                 if args.norm_obs:
                     agent.obs_norm.update(buf.obs.flatten(0, 1))
@@ -509,7 +510,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 sps = int((global_step - start_step) / elapsed)
                 logger.scalars("train", episode_stats.means(), global_step)
                 logger.scalars("losses", losses, global_step)
-                logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps), global_step)
+                logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps,
+                                              mean_l2_coef=step_args.mean_l2_coef), global_step)
                 logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time,
                                             update_time=update_time), global_step)
                 eta = elapsed / (iteration - first_iteration + 1) * (args.num_iterations - iteration)
@@ -627,9 +629,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 
 
 # ======================================================================== Supporting code: arguments and checks
-# Upstream's defaults on GPU. CPU simulation's few envs need larger batches, a pull of the mean toward 0 keeps
-# PickCube-v1's arm still at the goal (docs/design.md, "The CPU preset"), and lavapipe's ~0.1 s a frame would make
-# eval videos most of a CPU run.
+# Upstream's defaults on GPU. CPU simulation's few envs need larger batches and a pull of the mean toward 0
+# (docs/design.md, "The CPU preset"); lavapipe's ~0.1 s a frame would make eval videos most of a CPU run.
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01, capture_video=False)
 # Per-task values over the backend's preset; a flag given wins. CPU: measured here (docs/design.md, "Results across
@@ -693,13 +694,12 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
               "update_epochs", "eval_freq")  # env_workers may stay None: one per core
     checks = [(counts, lambda v: v is None or v >= 1, "at least 1"),
               (("env_worker_timeout", "rank_timeout"), lambda v: v > 0, "a positive number of seconds"),
-              (("mean_l2_coef",), lambda v: v >= 0, "0 (off) or positive")]  # a negative penalty rewards the drift
+              (("mean_l2_coef", "mean_l2_growth"), lambda v: v >= 0, "0 (off) or positive")]  # < 0 would reward drift
     for names, ok, what in checks:
         for name in names:
             if not ok(getattr(args, name)):
                 fail(f"--{name.replace('_', '-')} must be {what}, got {getattr(args, name)}")
-    # Adam's first step is lr / (1 - beta1)
-    if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):
+    if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step: lr / 0.1
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")

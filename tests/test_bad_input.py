@@ -50,6 +50,8 @@ CHEAP = {
                                     ["--env-worker-timeout must be a positive number of seconds", "got -1.0"]),
     "negative_mean_l2_coef": (["--num-envs", "2", "--mean-l2-coef", "-1e-3"],
                               ["--mean-l2-coef must be 0 (off) or positive", "got -0.001"]),
+    "negative_mean_l2_growth": (["--num-envs", "2", "--mean-l2-growth", "-0.5"],
+                                ["--mean-l2-growth must be 0 (off) or positive", "got -0.5"]),
 }
 
 

@@ -32,7 +32,8 @@ BASE = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-eval-envs", "1
 WORKERS = BASE + ["--num-envs", "2", "--env-workers", "2"]  # one env worker process per env: the EnvWorkerPool path
 BATCH = 100  # 2 envs * 50 steps
 # A and B of the resume tests: 4 iterations, a checkpoint before each (ckpt_<k+1>.pt holds k completed iterations)
-RESUME_ARGS = WORKERS + ["--total-timesteps", "400", "--eval-freq", "1", "--seed", "5", "--anneal-lr"]
+RESUME_ARGS = WORKERS + ["--total-timesteps", "400", "--eval-freq", "1", "--seed", "5", "--anneal-lr",
+                         "--mean-l2-growth", "100"]  # the pull's coefficient: 0.01 + 100 * steps / 1e6
 # runs that the tests stop long before their end; no evaluation after the first
 LONG_ARGS = WORKERS + ["--total-timesteps", "100000", "--eval-freq", "1000", "--seed", "7"]
 ITER_LINE = re.compile(r"^iter (\d+)/(\d+) \| step (\d+)", re.M)
@@ -484,11 +485,12 @@ def test_resumed_tensorboard_curves_have_no_duplicate_steps(interrupted_b, resum
     assert eval_steps == [0, 100, 200, 300, 400]  # before each iteration (--eval-freq 1) and the final one
 
 
-def test_resumed_run_continues_the_lr_schedule(run_a, interrupted_b, resumed_b):
-    a = read_scalars(run_a[1])["charts/learning_rate"]
-    b = read_scalars(interrupted_b.run_dir)["charts/learning_rate"]
-    assert b == a  # exact: the annealed LR depends only on the iteration
-    assert [v for _, v in a] == pytest.approx([3e-4 * (1 - i / 4) for i in range(4)], rel=1e-6)
+def test_resumed_run_continues_the_lr_and_pull_schedules(run_a, interrupted_b, resumed_b):
+    a, b = read_scalars(run_a[1]), read_scalars(interrupted_b.run_dir)
+    assert b["charts/learning_rate"] == a["charts/learning_rate"]  # exact: the annealed LR depends only on the step
+    assert [v for _, v in a["charts/learning_rate"]] == pytest.approx([3e-4 * (1 - i / 4) for i in range(4)], rel=1e-6)
+    assert b["charts/mean_l2_coef"] == a["charts/mean_l2_coef"]  # the pull grows with the step, resumed or not
+    assert [v for _, v in a["charts/mean_l2_coef"]] == pytest.approx([0.01 + 0.01 * i for i in range(4)], rel=1e-6)
 
 
 def test_resume_of_a_finished_run_with_a_larger_total_continues_it(extended_then_sigterm, run_a):
@@ -558,6 +560,8 @@ def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would
     lr = read_scalars(resized.run_dir)["charts/learning_rate"][4:]
     assert [s for s, _ in lr] == steps
     assert [v for _, v in lr] == pytest.approx([3e-4 * (1 - (s - resized.batch) / resized.total) for s in steps])
+    pull = read_scalars(resized.run_dir)["charts/mean_l2_coef"][4:]
+    assert [v for _, v in pull] == pytest.approx([0.01 + 100 * (s - resized.batch) / 1e6 for s in steps])
     for line in resized.result.stdout.splitlines():
         if line.startswith("iter "):
             assert re.search(r"ETA 0:00:\d\d$", line), line  # a minute at most: a few iterations of seconds
