@@ -122,7 +122,7 @@ class Args:
     """coefficient of a penalty on the policy's squared mean, pulling actions toward "hold still" under a delta
     controller, so that joints the reward cannot see stop drifting (default: 0 on GPU, 0.01 on CPU)"""
     mean_l2_growth: float = 0.0
-    """how much --mean-l2-coef grows per million env steps: a pull that stills the arm at the goal slows it early"""
+    """--mean-l2-coef's growth per million env steps: a pull that stills the arm at the goal would slow the approach"""
     vf_coef: float = 0.5
     """coefficient of the value loss"""
     max_grad_norm: float = 0.5
