@@ -480,6 +480,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                     evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
                 if args.anneal_lr:  # what a fresh run of this --total-timesteps has at this step
                     optimizer.param_groups[0]["lr"] = (1.0 - global_step / args.total_timesteps) * args.learning_rate
+                step_args = replace(args, mean_l2_coef=args.mean_l2_coef + args.mean_l2_growth * global_step / 1e6)
 
                 rollout_start = time.time()
                 next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, next_obs, next_done, args)
@@ -491,7 +492,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
 
                 update_start = time.time()
                 torch.set_num_threads(update_threads)
-                step_args = replace(args, mean_l2_coef=args.mean_l2_coef + args.mean_l2_growth * global_step / 1e6)
                 losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, step_args)
                 torch.set_num_threads(rollout_threads)
                 if args.norm_obs:
