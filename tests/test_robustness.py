@@ -557,10 +557,11 @@ def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would
     final = torch.load(resized.run_dir / "final_ckpt.pt", weights_only=True)
     assert final["global_step"] == resized.total and final["iteration"] == last
     # --anneal-lr: what a fresh run of this total has at each iteration's first step
-    lr = read_scalars(resized.run_dir)["charts/learning_rate"][4:]
+    scalars = read_scalars(resized.run_dir)
+    lr = scalars["charts/learning_rate"][4:]
     assert [s for s, _ in lr] == steps
     assert [v for _, v in lr] == pytest.approx([3e-4 * (1 - (s - resized.batch) / resized.total) for s in steps])
-    pull = read_scalars(resized.run_dir)["charts/mean_l2_coef"][4:]
+    pull = scalars["charts/mean_l2_coef"][4:]
     assert [v for _, v in pull] == pytest.approx([0.01 + 100 * (s - resized.batch) / 1e6 for s in steps])
     for line in resized.result.stdout.splitlines():
         if line.startswith("iter "):
