@@ -641,7 +641,7 @@ ROLL_BALL = dict(num_steps=80, gamma=0.95)  # upstream's; its episodes are 80 st
 TASK_SETTINGS = {
     "PushCube-v1": dict(gpu=dict(num_envs=2048, update_epochs=8, num_steps=20)),
     "PickCube-v1": dict(gpu=UPSTREAM_GPU),
-    "PokeCube-v1": dict(cpu=dict(norm_obs=True, mean_l2_growth=0.03),
+    "PokeCube-v1": dict(cpu=dict(norm_obs=True, mean_l2_coef=0.0, mean_l2_growth=0.055),
                         gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
     "LiftPegUpright-v1": dict(cpu=dict(norm_obs=True)),
     "MS-CartpoleBalance-v1": dict(cpu=CARTPOLE,
