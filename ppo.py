@@ -643,7 +643,7 @@ TASK_SETTINGS = {
     "PickCube-v1": dict(gpu=UPSTREAM_GPU),
     "PokeCube-v1": dict(cpu=dict(norm_obs=True, mean_l2_coef=0.0, mean_l2_growth=0.055),
                         gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
-    "LiftPegUpright-v1": dict(cpu=dict(norm_obs=True, gamma=0.9)),
+    "LiftPegUpright-v1": dict(cpu=dict(norm_obs=True, gamma=0.85)),
     "MS-CartpoleBalance-v1": dict(cpu=CARTPOLE,
                                   gpu=dict(UPSTREAM_GPU, **CARTPOLE, total_timesteps=4_000_000, eval_freq=5)),
     "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
