@@ -534,8 +534,7 @@ def main(argv: Optional[list[str]] = None):
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `ppo.py --help | head` ends quietly, as a Unix tool does
     args = tyro.cli(Args, args=argv)
     signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # Python's own: a dead env worker's pipe raises, not kills
-    # ManiSkill's trajectory writer imports GitPython, which refuses to import on a machine without a git executable
-    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # GitPython, which ManiSkill imports, wants a git executable
     given = flags_given(argv)
     ckpt = load_checkpoint(args.resume) if args.resume else None
     if args.resume:
@@ -1124,6 +1123,7 @@ class EnvWorkerPool:
         self.pipes, self.processes = [], []
 
 
+@torch.inference_mode()  # ManiSkill steps with many small tensor ops: no autograd bookkeeping for them
 def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     """A CPU env worker: builds its envs, sends their spaces, answers commands with ("ok", numpy arrays) until "close";
     on an exception it answers ("error", what was raised) and exits."""

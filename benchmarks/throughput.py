@@ -3,10 +3,12 @@
     python benchmarks/throughput.py --env-id PushCube-v1 [--iterations 50] [--raw-steps 800] [-- ppo.py flags]
 
 This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the two figures are taken
-in turns, in one process, over the same envs (same backend, num_envs, wrappers and reconfiguration as ppo.py builds):
+in turns, in one process, over envs made alike (same backend, num_envs, wrappers and reconfiguration as ppo.py builds):
 
 - raw: `--raw-steps` env steps of random actions through envs.raw_step, which on CPU sends every worker its actions
-  and waits for all of them at every step, as gymnasium's AsyncVectorEnv does.
+  and waits for all of them at every step, as gymnasium's AsyncVectorEnv does. On CPU these are workers of their own
+  whose envs step with torch's autograd bookkeeping on, as a plain gymnasium loop steps them, where ppo.py's workers
+  step under torch.inference_mode: the raw figure measures the machine and the simulator, not ppo.py.
 - training: one ppo.py iteration built from ppo.py's own functions as train() calls them (envs.rollout, compute_gae,
   ppo_update with every core, and eval_envs.evaluate at iteration 1, every --eval-freq and after the last), so the
   periodic evaluation is included; start-up, TensorBoard writes and checkpoints are not.
@@ -16,12 +18,14 @@ each, their ratio, and where the training time went.
 """
 
 import argparse
+import functools
 import os
 import sys
 import time
 from collections import Counter
 from pathlib import Path
 
+import gymnasium as gym
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -49,15 +53,43 @@ def main():
         torch.set_num_threads(1)
     envs = ppo.make_envs(args, backend, args.num_envs, device, for_eval=False)
     eval_envs = ppo.make_envs(args, backend, args.num_eval_envs, device, for_eval=True)
+    raw_envs = grad_mode_pool(args) if isinstance(envs, ppo.EnvWorkerPool) else envs
     try:
-        report(opts, args, backend, device, envs, eval_envs)
+        report(opts, args, backend, device, envs, eval_envs, raw_envs)
     finally:
-        envs.close()
-        eval_envs.close()
+        for e in {envs, eval_envs, raw_envs}:
+            e.close()
 
 
-def report(opts, args, backend, device, envs, eval_envs):
-    agent = ppo.Agent(envs).to(device)
+class GradModeEnv(gym.Wrapper):
+    """A CPU env made, reset and stepped outside torch.inference_mode, which ppo.py's env workers run in."""
+
+    def step(self, action):
+        with torch.inference_mode(False):
+            return self.env.step(action)
+
+    def reset(self, **kwargs):
+        with torch.inference_mode(False):
+            return self.env.reset(**kwargs)
+
+
+def make_grad_mode_env(make_env):
+    with torch.inference_mode(False):
+        return GradModeEnv(make_env())
+
+
+def grad_mode_pool(args):
+    """Env workers like the training envs' (the same envs per worker) whose envs are GradModeEnvs."""
+    workers = ppo.env_worker_count(args.num_envs, args.env_workers or len(os.sched_getaffinity(0)))
+    env_fns = [functools.partial(make_grad_mode_env, f) for f in ppo.cpu_env_fns(args, args.num_envs, for_eval=False)]
+    pool = ppo.EnvWorkerPool(env_fns, [args.seed + w for w in range(workers)], args.env_worker_timeout,
+                             name="raw CPU env worker", norm_obs=args.norm_obs)
+    pool.reset(args.seed)
+    return pool
+
+
+def report(opts, args, backend, device, envs, eval_envs, raw_envs):
+    agent = ppo.Agent(envs, args.norm_obs).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
     buf = ppo.Rollout.empty(args.num_steps, args.num_envs, envs.single_observation_space.shape,
                             envs.single_action_space.shape, device)
@@ -78,7 +110,7 @@ def report(opts, args, backend, device, envs, eval_envs):
 
     def raw():
         for _ in range(raw_iters):
-            obs, _, term, trunc = envs.raw_step(random_actions(args.num_envs))
+            obs, _, term, trunc = raw_envs.raw_step(random_actions(args.num_envs))
         return obs.to(device), (term | trunc).to(device).float()
 
     def iteration(it):
@@ -96,10 +128,14 @@ def report(opts, args, backend, device, envs, eval_envs):
         torch.set_num_threads(update_threads)
         timed("update", lambda: ppo.ppo_update(agent, optimizer, buf, advantages, returns, args))
         torch.set_num_threads(rollout_threads)
+        if args.norm_obs:
+            timed("update", lambda: agent.obs_norm.update(buf.obs.flatten(0, 1)))
 
     raw()  # warm-up
     for it in range(1, opts.iterations + 1):
-        next_obs, next_done = timed("raw", raw)
+        raw_obs, raw_done = timed("raw", raw)
+        if raw_envs is envs:  # the raw steps moved the training envs on
+            next_obs, next_done = raw_obs, raw_done
         iteration(it)
     timed("eval", lambda: eval_envs.evaluate(agent, args.num_eval_steps, args.seed))  # train() ends with one
 

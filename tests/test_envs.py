@@ -114,6 +114,30 @@ def test_cpu_envs_report_episode_ends_as_maniskill_does():
     assert info["final_info"]["episode"]["return_"][1].item() == 13.0
 
 
+class AutogradModeEnv(CountingEnv):
+    """Observation [inference mode on, grad mode on], as they are where the env is reset and stepped."""
+
+    def obs(self):
+        return np.array([torch.is_inference_mode_enabled(), torch.is_grad_enabled()], dtype=np.float32)
+
+
+def test_env_workers_step_their_envs_in_inference_mode():
+    """ManiSkill's CPU step is many small tensor ops: the workers reset and step their envs under
+    torch.inference_mode, which skips autograd's bookkeeping of them, in rollouts and raw steps alike."""
+    env_fns = [functools.partial(AutogradModeEnv, i, 3, True) for i in range(2)]
+    pool = ppo.EnvWorkerPool(env_fns, [1, 2], 60.0, name="worker", norm_obs=False)
+    try:
+        args = ppo.Args(num_steps=4)
+        buf = ppo.Rollout.empty(args.num_steps, 2, (2,), (1,), "cpu")
+        next_obs, *_ = pool.rollout(ppo.Agent(pool), buf, pool.reset(seed=0), torch.zeros(2), args)
+        seen = torch.cat([buf.obs.flatten(0, 1), next_obs, pool.raw_step(torch.zeros(2, 1))[0]])
+    finally:
+        pool.close()
+    assert seen.tolist() == [[1.0, 0.0]] * len(seen)
+    in_process = ppo.CPUEnvs(env_fns)
+    assert in_process.reset(seed=0)[0].tolist() == [[0.0, 1.0]] * 2  # what the test would see without it
+
+
 @pytest.fixture(scope="module")
 def worker_rollouts():
     """Two rollouts of 60 steps (PushCube-v1 truncates at 50) in 2 workers of 2 envs with one policy from the same
