@@ -53,8 +53,10 @@ def main():
         torch.set_num_threads(1)
     envs = ppo.make_envs(args, backend, args.num_envs, device, for_eval=False)
     eval_envs = ppo.make_envs(args, backend, args.num_eval_envs, device, for_eval=True)
-    raw_envs = grad_mode_pool(args) if isinstance(envs, ppo.EnvWorkerPool) else envs
+    raw_envs = envs
     try:
+        if isinstance(envs, ppo.EnvWorkerPool):
+            raw_envs = grad_mode_pool(args, envs)
         report(opts, args, backend, device, envs, eval_envs, raw_envs)
     finally:
         for e in {envs, eval_envs, raw_envs}:
@@ -63,6 +65,10 @@ def main():
 
 class GradModeEnv(gym.Wrapper):
     """A CPU env made, reset and stepped outside torch.inference_mode, which ppo.py's env workers run in."""
+
+    def __init__(self, make_env):
+        with torch.inference_mode(False):
+            super().__init__(make_env())
 
     def step(self, action):
         with torch.inference_mode(False):
@@ -73,16 +79,10 @@ class GradModeEnv(gym.Wrapper):
             return self.env.reset(**kwargs)
 
 
-def make_grad_mode_env(make_env):
-    with torch.inference_mode(False):
-        return GradModeEnv(make_env())
-
-
-def grad_mode_pool(args):
-    """Env workers like the training envs' (the same envs per worker) whose envs are GradModeEnvs."""
-    workers = ppo.env_worker_count(args.num_envs, args.env_workers or len(os.sched_getaffinity(0)))
-    env_fns = [functools.partial(make_grad_mode_env, f) for f in ppo.cpu_env_fns(args, args.num_envs, for_eval=False)]
-    pool = ppo.EnvWorkerPool(env_fns, [args.seed + w for w in range(workers)], args.env_worker_timeout,
+def grad_mode_pool(args, envs: "ppo.EnvWorkerPool"):
+    """As many env workers as `envs` has, with the same envs each, but GradModeEnvs."""
+    env_fns = [functools.partial(GradModeEnv, f) for f in ppo.cpu_env_fns(args, args.num_envs, for_eval=False)]
+    pool = ppo.EnvWorkerPool(env_fns, [args.seed + w for w in range(len(envs.groups))], args.env_worker_timeout,
                              name="raw CPU env worker", norm_obs=args.norm_obs)
     pool.reset(args.seed)
     return pool
