@@ -31,6 +31,7 @@ from collections import Counter
 from dataclasses import asdict, dataclass, fields, replace
 from pathlib import Path
 from typing import Literal, Optional
+
 import gymnasium as gym
 import numpy as np
 import torch
@@ -243,8 +244,15 @@ class Rollout:
     @classmethod
     def empty(cls, num_steps, num_envs, obs_shape, act_shape, device):
         z = functools.partial(torch.zeros, device=device)
-        return cls(z((num_steps, num_envs) + obs_shape), z((num_steps, num_envs) + act_shape), z(num_steps, num_envs),
-                   z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs), z(num_steps, num_envs))
+        return cls(
+            z((num_steps, num_envs) + obs_shape),
+            z((num_steps, num_envs) + act_shape),
+            z(num_steps, num_envs),
+            z(num_steps, num_envs),
+            z(num_steps, num_envs),
+            z(num_steps, num_envs),
+            z(num_steps, num_envs),
+        )
 
 
 class EpisodeStats:
@@ -295,8 +303,9 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
 
 
 # ----------------------------------------------------------------------------------------------------------------- GAE
-def compute_gae(rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda,
-                finite_horizon_gae=False):
+def compute_gae(
+    rewards, values, dones, final_values, next_value, next_done, gamma, gae_lambda, finite_horizon_gae=False
+):
     """Advantages and returns, (num_steps, num_envs). dones[t] = 1: obs[t] begins a new episode; final_values[t]: the
     bootstrap value of an episode that ended at step t, else 0; next_value/next_done: the step after."""
     num_steps = rewards.shape[0]
@@ -334,13 +343,18 @@ def ppo_loss(newlogprob, oldlogprob, advantages, newvalue, oldvalue, returns, en
     else:
         v_loss = 0.5 * v_loss_unclipped.mean()
     entropy_loss = entropy.mean()
-    mean_l2_loss = (mean ** 2).sum(1).mean()
+    mean_l2_loss = (mean**2).sum(1).mean()
     loss = pg_loss - args.ent_coef * entropy_loss + args.vf_coef * v_loss + args.mean_l2_coef * mean_l2_loss
     with torch.no_grad():
-        stats = dict(policy_loss=pg_loss.detach(), value_loss=v_loss.detach(), entropy=entropy_loss.detach(),
-                     mean_l2_loss=mean_l2_loss.detach(), old_approx_kl=(-logratio).mean(),
-                     approx_kl=((ratio - 1) - logratio).mean(),
-                     clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean())
+        stats = dict(
+            policy_loss=pg_loss.detach(),
+            value_loss=v_loss.detach(),
+            entropy=entropy_loss.detach(),
+            mean_l2_loss=mean_l2_loss.detach(),
+            old_approx_kl=(-logratio).mean(),
+            approx_kl=((ratio - 1) - logratio).mean(),
+            clipfrac=((ratio - 1).abs() > args.clip_coef).float().mean(),
+        )
     return loss, stats
 
 
@@ -359,15 +373,16 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
     for _epoch in range(args.update_epochs):
         perm = torch.randperm(batch_size, device=b_obs.device)
         for start in range(0, batch_size, minibatch_size):
-            mb = perm[start:start + minibatch_size]
+            mb = perm[start : start + minibatch_size]
             probs, newvalue = agent.distribution(b_obs[mb]), agent.get_value(b_obs[mb])
             newlogprob, entropy = probs.log_prob(b_actions[mb]).sum(1), probs.entropy().sum(1)
             mb_adv = b_advantages[mb]
             if args.norm_adv:
                 mean, std = RANKS.mean_std(mb_adv)
                 mb_adv = (mb_adv - mean) / (std + 1e-8)
-            loss, stats = ppo_loss(newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy,
-                                   probs.mean, args)
+            loss, stats = ppo_loss(
+                newlogprob, b_logprobs[mb], mb_adv, newvalue, b_values[mb], b_returns[mb], entropy, probs.mean, args
+            )
             clipfracs.append(stats["clipfrac"])
             kl_stop = args.target_kl is not None and bool(RANKS.mean(stats["approx_kl"]) > args.target_kl)
             if kl_stop:
@@ -423,14 +438,24 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
             import wandb
         except ImportError:
             fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
-        wandb.init(project=args.wandb_project_name, entity=args.wandb_entity, sync_tensorboard=True, config=vars(args),
-                   name=run_dir.name, save_code=True)
-    RANKS.print(f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
-                f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
-                f"{completed + 1}..{args.num_iterations} of {args.batch_size} steps")
+        wandb.init(
+            project=args.wandb_project_name,
+            entity=args.wandb_entity,
+            sync_tensorboard=True,
+            config=vars(args),
+            name=run_dir.name,
+            save_code=True,
+        )
+    RANKS.print(
+        f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
+        f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
+        f"{completed + 1}..{args.num_iterations} of {args.batch_size} steps"
+    )
     if args.resume and ckpt.get("ranks", 1) != RANKS.world:
-        RANKS.print(f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
-                    f"{envs.num_envs} of its {args.num_envs} envs each")
+        RANKS.print(
+            f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
+            f"{envs.num_envs} of its {args.num_envs} envs each"
+        )
     RANKS.start_alike(agent)
 
     obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
@@ -486,8 +511,17 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                 next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, next_obs, next_done, args)
                 with torch.no_grad():
                     next_value = agent.get_value(next_obs).view(-1)
-                    advantages, returns = compute_gae(buf.rewards, buf.values, buf.dones, buf.final_values, next_value,
-                                                      next_done, args.gamma, args.gae_lambda, args.finite_horizon_gae)
+                    advantages, returns = compute_gae(
+                        buf.rewards,
+                        buf.values,
+                        buf.dones,
+                        buf.final_values,
+                        next_value,
+                        next_done,
+                        args.gamma,
+                        args.gae_lambda,
+                        args.finite_horizon_gae,
+                    )
                 rollout_time = time.time() - rollout_start
 
                 update_start = time.time()
@@ -501,35 +535,48 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
                     eval_envs.check_workers()
                 episode_stats, signum, diverged = RANKS.agree(episode_stats, stop.signum, diverged)
                 if diverged:
-                    fail(f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
-                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
-                         "--learning-rate or --reward-scale")
+                    fail(
+                        f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
+                        f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
+                        "--learning-rate or --reward-scale"
+                    )
                 completed, global_step = iteration, global_step + args.batch_size
 
                 elapsed = time.time() - start_time
                 sps = int((global_step - start_step) / elapsed)
                 logger.scalars("train", episode_stats.means(), global_step)
                 logger.scalars("losses", losses, global_step)
-                logger.scalars("charts", dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps,
-                                              mean_l2_coef=step_args.mean_l2_coef), global_step)
-                logger.scalars("time", dict(rollout_time=rollout_time, env_step_time=step_time,
-                                            update_time=update_time), global_step)
+                logger.scalars(
+                    "charts",
+                    dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps, mean_l2_coef=step_args.mean_l2_coef),
+                    global_step,
+                )
+                logger.scalars(
+                    "time",
+                    dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
+                    global_step,
+                )
                 eta = elapsed / (iteration - first_iteration + 1) * (args.num_iterations - iteration)
-                RANKS.print(f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-                            f"{eval_summary} | ETA {datetime.timedelta(seconds=int(eta))}")
+                RANKS.print(
+                    f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
+                    f"{eval_summary} | ETA {datetime.timedelta(seconds=int(eta))}"
+                )
                 if signum is not None:
                     stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
         except EnvWorkerError as e:
             stop_with_checkpoint(str(e), 1)
         evaluate_and_checkpoint("final_ckpt.pt")
     took = datetime.timedelta(seconds=int(time.time() - start_time))
-    RANKS.print(f"done: {global_step} steps in {took}, {eval_summary}"
-                + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""))
+    RANKS.print(
+        f"done: {global_step} steps in {took}, {eval_summary}"
+        + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else "")
+    )
 
 
 # ---------------------------------------------------------------------------------------------------------------- main
 def main(argv: Optional[list[str]] = None):
     import tyro
+
     argv = sys.argv[1:] if argv is None else argv
     signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `ppo.py --help | head` ends quietly, as a Unix tool does
     args = tyro.cli(Args, args=argv)
@@ -546,8 +593,10 @@ def main(argv: Optional[list[str]] = None):
     if args.resume:  # the run goes on from its step with the batches that fit, whatever their size now
         args.num_iterations = ckpt["iteration"] + (args.total_timesteps - ckpt["global_step"]) // args.batch_size
         if args.num_iterations <= ckpt["iteration"]:
-            fail(f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps {args.total_timesteps} "
-                 f"steps, with no room for a batch of {args.batch_size}; pass a larger --total-timesteps to go on")
+            fail(
+                f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps {args.total_timesteps} "
+                f"steps, with no room for a batch of {args.batch_size}; pass a larger --total-timesteps to go on"
+            )
     envs = eval_envs = run_dir = None
     try:
         # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
@@ -560,8 +609,10 @@ def main(argv: Optional[list[str]] = None):
             if args.evaluate:
                 trajectory = eval_output_dir(args) / "trajectory.h5"
                 if args.save_trajectory and trajectory.exists():
-                    fail(f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
-                         "--no-save-trajectory")
+                    fail(
+                        f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
+                        "--no-save-trajectory"
+                    )
                 check_writable(trajectory.parent)
             else:
                 run_dir = run_directory(args)
@@ -581,17 +632,32 @@ def main(argv: Optional[list[str]] = None):
             if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
                 videos = run_dir / "train_videos" / (f"rank{RANKS.rank}" if RANKS.world > 1 else "")
                 train_videos = dict(output_dir=videos, save_video=True, save_trajectory=False)
-                envs = make_envs(args, backend, args.num_envs // RANKS.world, device, for_eval=False,
-                                 record=train_videos if args.save_train_video_freq else None)
+                envs = make_envs(
+                    args,
+                    backend,
+                    args.num_envs // RANKS.world,
+                    device,
+                    for_eval=False,
+                    record=train_videos if args.save_train_video_freq else None,
+                )
             if RANKS.main:  # the other ranks of a torchrun job train only
                 trajectories = args.evaluate and args.save_trajectory
                 eval_dir = eval_output_dir(args) if args.evaluate else run_dir / "videos"
                 eval_videos = dict(output_dir=eval_dir, save_video=args.capture_video, save_trajectory=trajectories)
-                eval_envs = make_envs(args, backend, args.num_eval_envs, device, for_eval=True,
-                                      record=eval_videos if args.capture_video or trajectories else None)
+                eval_envs = make_envs(
+                    args,
+                    backend,
+                    args.num_eval_envs,
+                    device,
+                    for_eval=True,
+                    record=eval_videos if args.capture_video or trajectories else None,
+                )
         if stop.signum is not None:
-            print(f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
-                  f"{nothing_lost(run_dir)}", file=sys.stderr)
+            print(
+                f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
+                f"{nothing_lost(run_dir)}",
+                file=sys.stderr,
+            )
             sys.exit(128 + stop.signum)
         if args.evaluate:
             return run_evaluation_only(args, eval_envs, ckpt, device)
@@ -640,11 +706,14 @@ ROLL_BALL = dict(num_steps=80, gamma=0.95)  # upstream's; its episodes are 80 st
 TASK_SETTINGS = {
     "PushCube-v1": dict(gpu=dict(num_envs=2048, update_epochs=8, num_steps=20)),
     "PickCube-v1": dict(gpu=UPSTREAM_GPU),
-    "PokeCube-v1": dict(cpu=dict(norm_obs=True, mean_l2_coef=0.0, mean_l2_growth=0.055),
-                        gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10)),
+    "PokeCube-v1": dict(
+        cpu=dict(norm_obs=True, mean_l2_coef=0.0, mean_l2_growth=0.055),
+        gpu=dict(UPSTREAM_GPU, num_steps=20, total_timesteps=3_000_000, eval_freq=10),
+    ),
     "LiftPegUpright-v1": dict(cpu=dict(norm_obs=True, gamma=0.85)),
-    "MS-CartpoleBalance-v1": dict(cpu=CARTPOLE,
-                                  gpu=dict(UPSTREAM_GPU, **CARTPOLE, total_timesteps=4_000_000, eval_freq=5)),
+    "MS-CartpoleBalance-v1": dict(
+        cpu=CARTPOLE, gpu=dict(UPSTREAM_GPU, **CARTPOLE, total_timesteps=4_000_000, eval_freq=5)
+    ),
     "StackCube-v1": dict(gpu=dict(UPSTREAM_GPU, total_timesteps=25_000_000)),
     "PushT-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, gamma=0.99, reward_scale=0.1, total_timesteps=25_000_000)),
     "PegInsertionSide-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=250_000_000)),
@@ -680,8 +749,11 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
     gpus = torch.cuda.device_count() if cuda_available and args.cuda else 0
     if RANKS.world > 1 and 0 < gpus < RANKS.local_world:  # local rank r trains on GPU r
-        fail(f"this node has {gpus} GPU(s) for the {RANKS.local_world} ranks torchrun started on it; pass "
-             f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU", every_rank=True)
+        fail(
+            f"this node has {gpus} GPU(s) for the {RANKS.local_world} ranks torchrun started on it; pass "
+            f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU",
+            every_rank=True,
+        )
     cpu_envs = cpu_default_num_envs(args.num_eval_envs) * RANKS.nodes  # --num-envs counts every rank's envs
     defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     unset = {f.name for f in fields(Args) if f.name not in given and getattr(args, f.name) == f.default}
@@ -689,11 +761,21 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
     values = {k: v for k, v in defaults.items() if k in unset or getattr(args, k) is None} | task
     preset = [f"{k}={v}" for k, v in values.items() if k not in task]
     args = replace(args, **values)
-    counts = ("num_envs", "num_eval_envs", "env_workers", "num_steps", "num_eval_steps", "num_minibatches",
-              "update_epochs", "eval_freq")  # env_workers may stay None: one per core
-    checks = [(counts, lambda v: v is None or v >= 1, "at least 1"),
-              (("env_worker_timeout", "rank_timeout"), lambda v: v > 0, "a positive number of seconds"),
-              (("mean_l2_coef", "mean_l2_growth"), lambda v: v >= 0, "0 (off) or positive")]  # < 0 would reward drift
+    counts = (
+        "num_envs",
+        "num_eval_envs",
+        "env_workers",
+        "num_steps",
+        "num_eval_steps",
+        "num_minibatches",
+        "update_epochs",
+        "eval_freq",
+    )  # env_workers may stay None: one per core
+    checks = [
+        (counts, lambda v: v is None or v >= 1, "at least 1"),
+        (("env_worker_timeout", "rank_timeout"), lambda v: v > 0, "a positive number of seconds"),
+        (("mean_l2_coef", "mean_l2_growth"), lambda v: v >= 0, "0 (off) or positive"),
+    ]  # < 0 would reward drift
     for names, ok, what in checks:
         for name in names:
             if not ok(getattr(args, name)):
@@ -706,14 +788,20 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         check_gpu_reconfiguration(args)
     args.batch_size = args.num_envs * args.num_steps
     if not args.evaluate and args.total_timesteps < args.batch_size:
-        fail(f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = "
-             f"{args.batch_size}); raise it or lower --num-envs/--num-steps")
+        fail(
+            f"--total-timesteps {args.total_timesteps} is less than one batch (num_envs * num_steps = "
+            f"{args.batch_size}); raise it or lower --num-envs/--num-steps"
+        )
     if args.num_envs % RANKS.world:
-        fail(f"--num-envs {args.num_envs} does not split evenly over the {RANKS.world} ranks of this torchrun job; "
-             f"pick a multiple of {RANKS.world}")
+        fail(
+            f"--num-envs {args.num_envs} does not split evenly over the {RANKS.world} ranks of this torchrun job; "
+            f"pick a multiple of {RANKS.world}"
+        )
     if (args.batch_size // RANKS.world) % args.num_minibatches:
-        fail(f"batch size {args.batch_size // RANKS.world} (num_envs * num_steps{RANKS.split}) is not divisible by "
-             f"--num-minibatches {args.num_minibatches}; pick a divisor of {args.batch_size // RANKS.world}")
+        fail(
+            f"batch size {args.batch_size // RANKS.world} (num_envs * num_steps{RANKS.split}) is not divisible by "
+            f"--num-minibatches {args.num_minibatches}; pick a divisor of {args.batch_size // RANKS.world}"
+        )
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = args.total_timesteps // args.batch_size
     own = f"; {args.env_id}'s own: " + ", ".join(f"{k}={v}" for k, v in task.items()) if task else ""
@@ -730,9 +818,11 @@ def check_gpu_reconfiguration(args: Args):
         sets.insert(0, ("", args.partial_reset, args.reconfiguration_freq, args.num_envs))
     for prefix, partial_reset, freq, num_envs in sets:
         if partial_reset and freq and num_envs > 1:
-            fail(f"--{prefix}reconfiguration-freq {freq} with --{prefix}partial-reset over {num_envs} envs is not "
-                 f"supported by ManiSkill's GPU simulation; pass --{prefix}reconfiguration-freq 0, "
-                 f"--no-{prefix}partial-reset or --sim-backend cpu")
+            fail(
+                f"--{prefix}reconfiguration-freq {freq} with --{prefix}partial-reset over {num_envs} envs is not "
+                f"supported by ManiSkill's GPU simulation; pass --{prefix}reconfiguration-freq 0, "
+                f"--no-{prefix}partial-reset or --sim-backend cpu"
+            )
 
 
 def flags_given(argv: list[str]) -> set[str]:
@@ -747,8 +837,10 @@ def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
     if cli.checkpoint or cli.evaluate:
         fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
     if "args" not in ckpt or "iteration" not in ckpt:
-        fail(f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
-             f"--checkpoint {path}")
+        fail(
+            f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
+            f"--checkpoint {path}"
+        )
     names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
     saved = {"mean_l2_coef": 0.0, **ckpt["args"]}  # runs checkpointed before the penalty existed trained without it
     given_values = {name: getattr(cli, name) for name in given & names}
@@ -761,6 +853,7 @@ def check_assets(env_id: str):
     """The task's missing assets: asked for at a terminal and downloaded by one process a node, or named with the
     command that fetches them. ManiSkill would ask midway through making an env, in a worker with no terminal."""
     from mani_skill.utils import assets, download_asset
+
     missing = missing_assets(env_id)
     needs = f"{env_id} needs assets that are not downloaded ({', '.join(missing)})"
     fetch = " && ".join(f"python -m mani_skill.utils.download_asset {asset_id}" for asset_id in missing)
@@ -783,6 +876,7 @@ def missing_assets(env_id: str) -> dict[str, list[str]]:
     from mani_skill.agents import REGISTERED_AGENTS
     from mani_skill.utils import assets
     from mani_skill.utils.registration import REGISTERED_ENVS
+
     robots, spec = None, REGISTERED_ENVS[env_id]
     for init in [vars(c)["__init__"] for c in spec.cls.__mro__ if inspect.isfunction(vars(c).get("__init__"))]:
         param = inspect.signature(init).parameters.get("robot_uids")
@@ -790,13 +884,18 @@ def missing_assets(env_id: str) -> dict[str, list[str]]:
         if robots:
             break
     robots = robots if isinstance(robots, (list, tuple)) else [robots]  # a uid, an agent class, or one per robot
-    ids = list(spec.asset_download_ids or []) + [i for r in robots if r in REGISTERED_AGENTS
-                                                 for i in REGISTERED_AGENTS[r].asset_download_ids]
+    ids = list(spec.asset_download_ids or []) + [
+        i for r in robots if r in REGISTERED_AGENTS for i in REGISTERED_AGENTS[r].asset_download_ids
+    ]
+
     def downloaded(source):  # ManiSkill's own check passes the empty folder that a failed download leaves
         path = Path(assets.DATA_SOURCES[source].output_dir) / assets.DATA_SOURCES[source].target_path
         return path.is_file() or path.is_dir() and any(path.iterdir())
-    groups = {i: assets.expand_data_group_into_individual_data_source_ids(i) if i in assets.DATA_GROUPS else [i]
-              for i in dict.fromkeys(ids)}
+
+    groups = {
+        i: assets.expand_data_group_into_individual_data_source_ids(i) if i in assets.DATA_GROUPS else [i]
+        for i in dict.fromkeys(ids)
+    }
     missing = {i: [s for s in sources if not downloaded(s)] for i, sources in groups.items()}
     return {i: sources for i, sources in missing.items() if sources}
 
@@ -804,11 +903,14 @@ def missing_assets(env_id: str) -> dict[str, list[str]]:
 def check_vulkan():
     """ManiSkill builds render materials even for state observations, so it needs a Vulkan device SAPIEN accepts."""
     import sapien
+
     try:
         sapien.render.RenderSystem()
     except RuntimeError as e:
-        fail(f"no Vulkan device that SAPIEN accepts ({e}); install an NVIDIA driver, or on CPU-only machines Mesa >= "
-             "23's lavapipe (Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`, see README)")
+        fail(
+            f"no Vulkan device that SAPIEN accepts ({e}); install an NVIDIA driver, or on CPU-only machines Mesa >= "
+            "23's lavapipe (Debian 12: `apt-get install -t bookworm-backports mesa-vulkan-drivers`, see README)"
+        )
 
 
 def check_writable(run_dir: Path):
@@ -839,6 +941,7 @@ def check_task(args: Args):
     """--env-id names a ManiSkill task; --num-eval-steps defaults to its whole episode, the official protocol."""
     import mani_skill.envs  # noqa: F401  (registers the tasks)
     from mani_skill.utils.registration import REGISTERED_ENVS  # ManiSkill's tasks, not gymnasium's others
+
     if args.env_id not in REGISTERED_ENVS:
         close = difflib.get_close_matches(args.env_id, list(REGISTERED_ENVS), n=3, cutoff=0.5)
         hint = f"; did you mean {', '.join(close)}?" if close else "; see mani_skill.envs for the registered tasks"
@@ -847,37 +950,51 @@ def check_task(args: Args):
     if args.num_eval_steps is None:
         args.num_eval_steps = min(horizon or 50, MAX_EVAL_STEPS)
         if args.num_eval_steps < (horizon or 0):
-            RANKS.print(f"note: evaluations stop at {MAX_EVAL_STEPS} steps, not {args.env_id}'s {horizon}: the "
-                        "episodes that end by then count (--num-eval-steps sets it)")
+            RANKS.print(
+                f"note: evaluations stop at {MAX_EVAL_STEPS} steps, not {args.env_id}'s {horizon}: the "
+                "episodes that end by then count (--num-eval-steps sets it)"
+            )
     elif horizon is not None and args.num_eval_steps < horizon:
-        RANKS.print(f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps "
-                    f"({horizon}): no eval episode can end, so eval metrics stay empty; use --num-eval-steps {horizon}")
+        RANKS.print(
+            f"WARNING: --num-eval-steps {args.num_eval_steps} is below {args.env_id}'s max episode steps "
+            f"({horizon}): no eval episode can end, so eval metrics stay empty; use --num-eval-steps {horizon}"
+        )
 
 
 # -------------------------------------------------------------------------------------------------------- Environments
 def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, record: Optional[dict] = None):
     """Training or eval envs behind one interface: in this process (LocalEnvs) or in CPU env workers (EnvWorkerPool)."""
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+
     try:
         if backend == "gpu" or num_envs == 1:
             env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
             gpu = "physx_cuda" + (f":{RANKS.local_rank}" if RANKS.world > 1 else "")  # under torchrun, this rank's
-            env = make_maniskill_env(args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs,
-                                     record)
+            env = make_maniskill_env(
+                args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs, record
+            )
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
             return LocalEnvs(envs, device)
         # the other ranks of a torchrun job wait while rank 0 evaluates
         max_workers = args.env_workers or (len(os.sched_getaffinity(0)) if for_eval else RANKS.cores())
         workers = env_worker_count(num_envs, max_workers)
         if workers < min(num_envs, max_workers):
-            print(f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
-                  f"process{'es' if workers > 1 else ''}, not {min(num_envs, max_workers)}, as each must hold as many "
-                  f"envs; an env count divisible by {max_workers} uses every core")
+            print(
+                f"note: the {num_envs} {'eval' if for_eval else 'training'} envs run in {workers} worker "
+                f"process{'es' if workers > 1 else ''}, not {min(num_envs, max_workers)}, as each must hold as many "
+                f"envs; an env count divisible by {max_workers} uses every core"
+            )
         first = RANKS.rank * workers  # worker w of rank r is worker r * workers + w of the job
-        torch_seeds = [int(np.random.SeedSequence([args.seed, for_eval, first + w]).generate_state(1)[0])
-                       for w in range(workers)]
-        return EnvWorkerPool(cpu_env_fns(args, num_envs, for_eval, record), torch_seeds, args.env_worker_timeout,
-                             name="CPU eval env worker" if for_eval else "CPU env worker", norm_obs=args.norm_obs)
+        torch_seeds = [
+            int(np.random.SeedSequence([args.seed, for_eval, first + w]).generate_state(1)[0]) for w in range(workers)
+        ]
+        return EnvWorkerPool(
+            cpu_env_fns(args, num_envs, for_eval, record),
+            torch_seeds,
+            args.env_worker_timeout,
+            name="CPU eval env worker" if for_eval else "CPU env worker",
+            norm_obs=args.norm_obs,
+        )
     except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
@@ -887,8 +1004,11 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
 def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[dict, bool, Optional[dict]]:
     """gym.make's keyword arguments, whether terminations are ignored (no partial resets), RecordEpisode's arguments."""
     ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
-    env_kwargs = dict(obs_mode="state", render_mode="rgb_array" if record and record["save_video"] else None,
-                      reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq)
+    env_kwargs = dict(
+        obs_mode="state",
+        render_mode="rgb_array" if record and record["save_video"] else None,
+        reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq,
+    )
     if args.control_mode is not None:
         env_kwargs["control_mode"] = args.control_mode
     if not torch.cuda.is_available():
@@ -896,10 +1016,17 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
     elif RANKS.world > 1:
         env_kwargs["render_backend"] = f"sapien_cuda:{RANKS.local_rank}"  # SAPIEN's "cuda" is the first GPU
     if record is not None:
-        trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps,
-                                                         every=args.save_train_video_freq)
-        record = dict(record, save_video_trigger=trigger, trajectory_name="trajectory",
-                      max_steps_per_video=args.num_eval_steps if for_eval else args.num_steps)
+        trigger = (
+            None
+            if for_eval
+            else functools.partial(video_trigger, num_steps=args.num_steps, every=args.save_train_video_freq)
+        )
+        record = dict(
+            record,
+            save_video_trigger=trigger,
+            trajectory_name="trajectory",
+            max_steps_per_video=args.num_eval_steps if for_eval else args.num_steps,
+        )
         if record["save_trajectory"]:
             record.update(source_type="rl", source_desc=f"ppo.py, deterministic policy of {args.checkpoint}")
     return env_kwargs, ignore_terminations, record
@@ -908,15 +1035,23 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
 def cpu_env_fns(args: Args, num_envs: int, for_eval: bool, record: Optional[dict] = None) -> list:
     """A maker for each CPU env (one ManiSkill instance each); env i records into record's output_dir/env{i}."""
     env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
-    return [functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id,
-                              record=record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}"))
-            for i in range(num_envs)]
+    return [
+        functools.partial(
+            make_cpu_env,
+            env_kwargs,
+            ignore_terminations,
+            env_id=args.env_id,
+            record=record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}"),
+        )
+        for i in range(num_envs)
+    ]
 
 
 def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Optional[dict] = None):
     """A ManiSkill env; `record`: RecordEpisode's arguments (output_dir, save_video, save_trajectory, ...), or None."""
     import mani_skill.envs  # noqa: F401  (env worker processes register the tasks too)
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
+
     env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
     if isinstance(env.action_space, gym.spaces.Dict):  # two-robot tasks; RecordEpisode samples actions as one array
         env = FlattenActionSpaceWrapper(env)
@@ -928,6 +1063,7 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Option
 def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
     """One ManiSkill CPU env (CPU simulation runs one env per ManiSkill instance), with numpy in and out."""
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
+
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     cpu_env = CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
     cpu_env.action_space = env.action_space  # it shows the unwrapped env's, unflattened, though it steps through env
@@ -997,10 +1133,18 @@ class CPUEnvs(gym.vector.SyncVectorEnv):
             final_obs[ended] = np.stack(info["final_obs"][ended])
             metrics = info["final_info"]["episode"]
             episode = {k: torch.from_numpy(v) for k, v in metrics.items() if not k.startswith("_")}
-            ends = dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode),
-                        _final_info=torch.from_numpy(ended))
-        return (torch.from_numpy(obs), torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(terminated),
-                torch.from_numpy(truncated), ends)
+            ends = dict(
+                final_observation=torch.from_numpy(final_obs),
+                final_info=dict(episode=episode),
+                _final_info=torch.from_numpy(ended),
+            )
+        return (
+            torch.from_numpy(obs),
+            torch.from_numpy(reward.astype(np.float32)),
+            torch.from_numpy(terminated),
+            torch.from_numpy(truncated),
+            ends,
+        )
 
 
 # --------------------------------------------------------------------------------------------- The CPU env worker pool
@@ -1042,8 +1186,12 @@ class EnvWorkerPool:
         """collect_rollout in every worker at once, each over its own envs, into `buf`. The workers' seeds come from
         the trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
         state, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
-        self._send([("rollout", (state, next_obs[group].cpu().numpy(), next_done[group].cpu().numpy(), args, seed))
-                    for group, seed in zip(self.groups, seeds)])
+        self._send(
+            [
+                ("rollout", (state, next_obs[group].cpu().numpy(), next_done[group].cpu().numpy(), args, seed))
+                for group, seed in zip(self.groups, seeds)
+            ]
+        )
         next_obs, next_done, stats, step_times = next_obs.clone(), next_done.clone(), EpisodeStats(), []
         for group, (parts, obs, done, sums, count, step_time) in zip(self.groups, self._answers()):
             for name, value in parts.items():
@@ -1060,8 +1208,9 @@ class EnvWorkerPool:
         results = self._answers(self.timeout * max(1.0, num_eval_steps / 100))  # a rollout's time per 100 steps
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
-        return dict({k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys},
-                    num_episodes=total)
+        return dict(
+            {k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys}, num_episodes=total
+        )
 
     def raw_step(self, actions) -> tuple:
         """One step of every worker's envs, waiting for all, for benchmarks: obs, rewards, terminations, truncations."""
@@ -1159,12 +1308,20 @@ def answer(envs: LocalEnvs, agent, command: str, data):
         return envs.evaluate(agent, *data)
     next_obs, next_done, args, seed = data  # "rollout", the one command left
     torch.manual_seed(seed)  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
-    buf = Rollout.empty(args.num_steps, envs.num_envs, envs.single_observation_space.shape,
-                        envs.single_action_space.shape, envs.device)
-    next_obs, next_done, stats, step_time = envs.rollout(agent, buf, torch.from_numpy(next_obs),
-                                                         torch.from_numpy(next_done), args)
-    return ({f.name: getattr(buf, f.name).numpy() for f in fields(buf)}, next_obs.numpy(), next_done.numpy(),
-            {k: float(v) for k, v in stats.sums.items()}, int(stats.count), step_time)
+    buf = Rollout.empty(
+        args.num_steps, envs.num_envs, envs.single_observation_space.shape, envs.single_action_space.shape, envs.device
+    )
+    next_obs, next_done, stats, step_time = envs.rollout(
+        agent, buf, torch.from_numpy(next_obs), torch.from_numpy(next_done), args
+    )
+    return (
+        {f.name: getattr(buf, f.name).numpy() for f in fields(buf)},
+        next_obs.numpy(),
+        next_done.numpy(),
+        {k: float(v) for k, v in stats.sums.items()},
+        int(stats.count),
+        step_time,
+    )
 
 
 def policy_state(agent) -> dict[str, np.ndarray]:
@@ -1176,6 +1333,7 @@ def start_fork_server():
     """Starts multiprocessing's fork server with ManiSkill imported (each env worker is forked from it, not importing it
     again), and it and the resource tracker with SIGINT and SIGTERM ignored: the trainer stops them and the workers."""
     from multiprocessing import forkserver, resource_tracker
+
     mp.set_forkserver_preload(["__main__", "mani_skill.envs"])
     previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in STOP_SIGNALS}
     try:
@@ -1189,14 +1347,17 @@ def start_fork_server():
 # ---------------------------------------------------------------------------- Checkpoints, evaluation outputs and logs
 def rng_state() -> dict:
     np_state = np.random.get_state()
-    return dict(torch=torch.get_rng_state(), python=random.getstate(),
-                cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
-                numpy=[np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]])
+    return dict(
+        torch=torch.get_rng_state(),
+        python=random.getstate(),
+        cuda=torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+        numpy=[np_state[0], torch.from_numpy(np_state[1].astype(np.int64)), *np_state[2:]],
+    )
 
 
 def set_rng_state(state: dict):
     torch.set_rng_state(state["torch"].cpu())
-    for device, cuda_state in enumerate(state["cuda"][:torch.cuda.device_count()]):  # the GPUs still visible
+    for device, cuda_state in enumerate(state["cuda"][: torch.cuda.device_count()]):  # the GPUs still visible
         torch.cuda.set_rng_state(cuda_state.cpu(), device)
     name, keys, *rest = state["numpy"]
     np.random.set_state((name, keys.numpy().astype(np.uint32), *rest))
@@ -1224,9 +1385,18 @@ def write_atomically(path: Path, data: bytes):
 
 def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs, evaluated: bool):
     """`iteration` counts the completed iterations; `evaluated`: this state's evaluation is logged already."""
-    state = dict(agent=agent.state_dict(), optimizer=optimizer.state_dict(), args=asdict(args), global_step=global_step,
-                 iteration=iteration, evaluated=evaluated, obs_shape=list(envs.single_observation_space.shape),
-                 act_shape=list(envs.single_action_space.shape), rng=rng_state(), ranks=RANKS.world)
+    state = dict(
+        agent=agent.state_dict(),
+        optimizer=optimizer.state_dict(),
+        args=asdict(args),
+        global_step=global_step,
+        iteration=iteration,
+        evaluated=evaluated,
+        obs_shape=list(envs.single_observation_space.shape),
+        act_shape=list(envs.single_action_space.shape),
+        rng=rng_state(),
+        ranks=RANKS.world,
+    )
     buffer = io.BytesIO()  # serialised here, written by write_atomically: torch's own file writer hides the OS error
     torch.save(state, buffer)
     write_atomically(path, buffer.getvalue())
@@ -1235,19 +1405,25 @@ def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, 
 def load_checkpoint(path: str) -> dict:
     """A ppo.py checkpoint, or upstream ManiSkill's bare agent state_dict; one-line errors for a missing or bad file."""
     if not os.path.isfile(path):
-        fail(f"checkpoint {path} does not exist; pass the path of a .pt file written by ppo.py, e.g. "
-             "runs/<run>/final_ckpt.pt")
+        fail(
+            f"checkpoint {path} does not exist; pass the path of a .pt file written by ppo.py, e.g. "
+            "runs/<run>/final_ckpt.pt"
+        )
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
         refused = isinstance(e, pickle.UnpicklingError)  # by weights_only, in words that advise loading it unsafely
         objects = pickled_objects(path) if refused else []
         if objects:
-            fail(f"checkpoint {path} holds pickled Python objects ({', '.join(objects[:3])}), not only tensors; "
-                 "ppo.py loads weights only, as unpickling such a file can run any code: use a ppo.py checkpoint")
+            fail(
+                f"checkpoint {path} holds pickled Python objects ({', '.join(objects[:3])}), not only tensors; "
+                "ppo.py loads weights only, as unpickling such a file can run any code: use a ppo.py checkpoint"
+            )
         detail = "" if refused else ": " + (str(e).splitlines() or [""])[0].split(". ")[0]
-        fail(f"checkpoint {path} cannot be read ({type(e).__name__}{detail}); it is truncated, corrupted or not a "
-             "ppo.py checkpoint")
+        fail(
+            f"checkpoint {path} cannot be read ({type(e).__name__}{detail}); it is truncated, corrupted or not a "
+            "ppo.py checkpoint"
+        )
     if not isinstance(ckpt, dict):
         fail(f"checkpoint {path} holds a {type(ckpt).__name__}, not a ppo.py checkpoint")
     return ckpt if "agent" in ckpt else dict(agent=ckpt)
@@ -1266,14 +1442,18 @@ def load_agent(agent, ckpt: dict, path: str, envs):
     obs_shape, act_shape = list(envs.single_observation_space.shape), list(envs.single_action_space.shape)
     saved = (ckpt.get("obs_shape"), ckpt.get("act_shape"))
     if saved[0] is not None and list(saved) != [obs_shape, act_shape]:
-        fail(f"checkpoint {path} was made for observations {saved[0]} and actions {saved[1]}, but this task gives "
-             f"{obs_shape} and {act_shape}; use the --env-id/--control-mode it was trained with")
+        fail(
+            f"checkpoint {path} was made for observations {saved[0]} and actions {saved[1]}, but this task gives "
+            f"{obs_shape} and {act_shape}; use the --env-id/--control-mode it was trained with"
+        )
     try:
         agent.load_state_dict(ckpt["agent"])
     except (RuntimeError, KeyError) as e:
         detail = "; ".join(line.strip() for line in str(e).splitlines()[1:3]) or str(e)
-        fail(f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode/--norm-obs it "
-             "was trained with")
+        fail(
+            f"checkpoint {path} does not fit this agent ({detail}); use the --env-id/--control-mode/--norm-obs it "
+            "was trained with"
+        )
 
 
 def latest_checkpoint(run_dir: Path) -> Optional[Path]:
@@ -1289,6 +1469,7 @@ def eval_output_dir(args: Args) -> Path:
 def merge_env_trajectories(out: Path):
     """On CPU each eval env records its trajectory into out/env{i}: ManiSkill's tool merges them into out/."""
     from mani_skill.trajectory.merge_trajectory import merge_trajectories
+
     parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
     if parts:  # none where the envs ran in this process: they record into out/ itself
         merge_trajectories(str(out / "trajectory.h5"), parts)
@@ -1305,6 +1486,7 @@ class Logger(contextlib.AbstractContextManager):
 
     def __init__(self, run_dir: Path, purge_step: Optional[int], active: bool = True):
         from torch.utils.tensorboard import SummaryWriter
+
         self.run_dir, self.writer = run_dir, None
         threading.excepthook = quiet_write_errors
         if active:  # under torchrun, on the main rank only
@@ -1360,8 +1542,9 @@ class Ranks:
             if device.type == "cuda":
                 torch.cuda.set_device(device)
             with self.reaching_the_others():
-                torch.distributed.init_process_group("nccl" if device.type == "cuda" else "gloo",
-                                                     timeout=datetime.timedelta(seconds=timeout))
+                torch.distributed.init_process_group(
+                    "nccl" if device.type == "cuda" else "gloo", timeout=datetime.timedelta(seconds=timeout)
+                )
 
     @contextlib.contextmanager
     def reaching_the_others(self):
@@ -1370,8 +1553,10 @@ class Ranks:
             yield
         except RuntimeError as e:
             reason = str(e).split("] ", 1)[-1].split(". ")[0]
-            raise RankError(f"lost the other ranks of this torchrun job ({reason}): one died, or kept the others "
-                            "waiting past --rank-timeout") from None
+            raise RankError(
+                f"lost the other ranks of this torchrun job ({reason}): one died, or kept the others "
+                "waiting past --rank-timeout"
+            ) from None
 
     def stop(self):
         if self.world > 1 and torch.distributed.is_initialized():

@@ -38,18 +38,34 @@ def main():
     parser.add_argument("--rounds", type=int, default=3)
     opts = parser.parse_args()
     steps = 100  # the CPU preset's --num-steps
-    flags = ["--env-id", opts.env_id, "--sim-backend", "cpu", "--num-envs", str(opts.num_envs), "--total-timesteps",
-             str(opts.iterations * opts.num_envs * steps), "--eval-freq", str(opts.iterations), "--no-save-model"]
+    flags = [
+        "--env-id",
+        opts.env_id,
+        "--sim-backend",
+        "cpu",
+        "--num-envs",
+        str(opts.num_envs),
+        "--total-timesteps",
+        str(opts.iterations * opts.num_envs * steps),
+        "--eval-freq",
+        str(opts.iterations),
+        "--no-save-model",
+    ]
     one = [sys.executable]
     ranks = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", str(opts.ranks)]
     ratios = []
     for round_ in range(1, opts.rounds + 1):
         first, second = training_sps(one, flags), training_sps(ranks, flags)
         ratios.append(second / first)
-        print(f"round {round_}: 1 process x {opts.num_envs} envs {first} SPS, {opts.ranks} ranks x "
-              f"{opts.num_envs // opts.ranks} envs {second} SPS, ratio {ratios[-1]:.2f}", flush=True)
-    print(f"{opts.env_id}: {opts.ranks} ranks / 1 process, training SPS ratio: median {statistics.median(ratios):.2f}, "
-          f"range {min(ratios):.2f}-{max(ratios):.2f} over {opts.rounds} rounds")
+        print(
+            f"round {round_}: 1 process x {opts.num_envs} envs {first} SPS, {opts.ranks} ranks x "
+            f"{opts.num_envs // opts.ranks} envs {second} SPS, ratio {ratios[-1]:.2f}",
+            flush=True,
+        )
+    print(
+        f"{opts.env_id}: {opts.ranks} ranks / 1 process, training SPS ratio: median {statistics.median(ratios):.2f}, "
+        f"range {min(ratios):.2f}-{max(ratios):.2f} over {opts.rounds} rounds"
+    )
 
 
 if __name__ == "__main__":

@@ -20,8 +20,21 @@ from pathlib import Path
 LABEL = "gpukit"  # local version label of every wheel this script writes: 3.0.1 -> 3.0.1+gpukit
 FIXED_TIME = (1980, 1, 1, 0, 0, 0)  # the earliest a ZIP entry can carry
 # Meshes, textures and environment maps: the data files --drop-assets-except removes unless a glob keeps them
-ASSET_SUFFIXES = {".glb", ".gltf", ".stl", ".obj", ".dae", ".ply", ".png", ".jpg", ".jpeg", ".hdr", ".exr", ".ktx",
-                  ".ktx2"}
+ASSET_SUFFIXES = {
+    ".glb",
+    ".gltf",
+    ".stl",
+    ".obj",
+    ".dae",
+    ".ply",
+    ".png",
+    ".jpg",
+    ".jpeg",
+    ".hdr",
+    ".exr",
+    ".ktx",
+    ".ktx2",
+}
 
 
 def record_line(name: str, data: bytes) -> str:
@@ -50,7 +63,7 @@ def write_wheel(path: Path, files: dict[str, tuple[bytes, int]], dist_info: str)
 
 def relabel(name: str, old: str, new: str) -> str:
     """The dist-info directory's new name: {dist}-{version} -> {dist}-{version}+gpukit."""
-    return new + name[len(old):] if name.startswith(old + "/") else name
+    return new + name[len(old) :] if name.startswith(old + "/") else name
 
 
 def trim(args):
@@ -67,8 +80,10 @@ def trim(args):
             continue
         asset = Path(name).suffix.lower() in ASSET_SUFFIXES
         drop = any(fnmatch.fnmatch(name, g) for g in args.drop) or (
-            args.drop_assets_except is not None and asset
-            and not any(fnmatch.fnmatch(name, g) for g in args.drop_assets_except))
+            args.drop_assets_except is not None
+            and asset
+            and not any(fnmatch.fnmatch(name, g) for g in args.drop_assets_except)
+        )
         if drop:
             dropped, dropped_bytes = dropped + 1, dropped_bytes + info.file_size
             continue
@@ -85,8 +100,10 @@ def trim(args):
     out = Path(args.out_dir) / f"{dist}-{version}+{LABEL}-{tags}.whl"
     write_wheel(out, files, new_info)
     kept = sum(len(d) for d, _ in files.values())
-    print(f"{out.name}: kept {len(files)} files ({kept / 2**20:.1f} MiB unpacked), dropped {dropped} "
-          f"({dropped_bytes / 2**20:.1f} MiB), added {len(args.add)}")
+    print(
+        f"{out.name}: kept {len(files)} files ({kept / 2**20:.1f} MiB unpacked), dropped {dropped} "
+        f"({dropped_bytes / 2**20:.1f} MiB), added {len(args.add)}"
+    )
 
 
 # ------------------------------------------------------------------------------------------------------------- Stubs
@@ -154,20 +171,27 @@ def stubs(args):
     for module, (package, names) in STUBS.items():
         children = sorted(m.rsplit(".", 1)[1] for m in STUBS if m.rpartition(".")[0] == module)
         source = STUB_SOURCE.format(
-            module=module, package=package,
+            module=module,
+            package=package,
             names="".join(f'{n} = _Missing("{module}.{n}")\n' for n in names),
-            submodules="".join(f"from . import {c}  # noqa: E402\n" for c in children))
+            submodules="".join(f"from . import {c}  # noqa: E402\n" for c in children),
+        )
         is_package = bool(children) or "." not in module
         path = module.replace(".", "/") + ("/__init__.py" if is_package else ".py")
         files[path] = (source.encode(), 0o644)
     version = "1.0"
     info = f"gpu_kit_stubs-{version}+{LABEL}.dist-info"
     top = sorted({m.split(".")[0] for m in STUBS})
-    files[f"{info}/METADATA"] = (f"Metadata-Version: 2.1\nName: gpu_kit_stubs\nVersion: {version}+{LABEL}\nSummary: "
-                                 "stubs of modules ManiSkill imports but ppo.py's GPU kit leaves out: "
-                                 f"{', '.join(top)}\n".encode(), 0o644)
-    files[f"{info}/WHEEL"] = (b"Wheel-Version: 1.0\nGenerator: benchmarks/gpu_kit_wheels.py\nRoot-Is-Purelib: true\n"
-                              b"Tag: py3-none-any\n", 0o644)
+    files[f"{info}/METADATA"] = (
+        f"Metadata-Version: 2.1\nName: gpu_kit_stubs\nVersion: {version}+{LABEL}\nSummary: "
+        "stubs of modules ManiSkill imports but ppo.py's GPU kit leaves out: "
+        f"{', '.join(top)}\n".encode(),
+        0o644,
+    )
+    files[f"{info}/WHEEL"] = (
+        b"Wheel-Version: 1.0\nGenerator: benchmarks/gpu_kit_wheels.py\nRoot-Is-Purelib: true\nTag: py3-none-any\n",
+        0o644,
+    )
     files[f"{info}/top_level.txt"] = ("\n".join(top).encode() + b"\n", 0o644)
     out = Path(args.out_dir) / f"gpu_kit_stubs-{version}+{LABEL}-py3-none-any.whl"
     write_wheel(out, files, info)
@@ -181,8 +205,12 @@ def main():
     t.add_argument("wheel")
     t.add_argument("out_dir")
     t.add_argument("--drop", action="append", default=[], help="glob of archive names to leave out")
-    t.add_argument("--drop-assets-except", action="append", default=None,
-                   help="leave out every mesh/texture/environment map except those matching this glob")
+    t.add_argument(
+        "--drop-assets-except",
+        action="append",
+        default=None,
+        help="leave out every mesh/texture/environment map except those matching this glob",
+    )
     t.add_argument("--add", action="append", default=[], help="ARCNAME=FILE: add (or replace) a file")
     s = sub.add_parser("stubs", help="the wheel of stub modules")
     s.add_argument("out_dir")

@@ -59,8 +59,13 @@ def main():
     opts = parser.parse_args()
 
     command = [sys.executable, str(ROOT / "ppo.py"), "--env-id", opts.env_id, *opts.ppo_flags]
-    run = subprocess.Popen(command, stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True,
-                           env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    run = subprocess.Popen(
+        command,
+        stdout=subprocess.PIPE,
+        stderr=subprocess.DEVNULL,
+        text=True,
+        env=dict(os.environ, PYTHONUNBUFFERED="1"),
+    )
     evaluated = threading.Event()
 
     def watch():  # drains ppo.py's output; its first `iter` line follows the first evaluation
@@ -89,8 +94,10 @@ def main():
         if role in first:
             print(f"  {role:24} {first[role]:8.1f} -> {last[role]:8.1f}  ({last[role] - first[role]:+.1f})")
     workers = [r for r in last if r in first and r != "trainer"]
-    print(f"  {'workers, all':24} {sum(first[r] for r in workers):8.1f} -> {sum(last[r] for r in workers):8.1f}  "
-          f"({sum(last[r] - first[r] for r in workers):+.1f})")
+    print(
+        f"  {'workers, all':24} {sum(first[r] for r in workers):8.1f} -> {sum(last[r] for r in workers):8.1f}  "
+        f"({sum(last[r] - first[r] for r in workers):+.1f})"
+    )
 
 
 if __name__ == "__main__":

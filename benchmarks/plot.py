@@ -17,7 +17,6 @@ import matplotlib
 
 matplotlib.use("Agg")  # no display needed
 import matplotlib.pyplot as plt  # noqa: E402
-
 from summarize import load_scalars  # noqa: E402
 
 
@@ -28,8 +27,12 @@ def main():
     parser.add_argument("--tag", default="eval/success_once", help="TensorBoard scalar to plot")
     parser.add_argument("--title", default=None)
     parser.add_argument("--grid", action="store_true", help="one panel per task, against env steps")
-    parser.add_argument("--until-minutes", type=float, default=math.inf,
-                        help="leave out what the runs logged after this many minutes of wall time")
+    parser.add_argument(
+        "--until-minutes",
+        type=float,
+        default=math.inf,
+        help="leave out what the runs logged after this many minutes of wall time",
+    )
     args = parser.parse_args()
     if args.grid:
         return grid(args.runs, args.out, args.until_minutes, args.title)
@@ -62,7 +65,7 @@ def logged_within(scalars: dict, tag: str, until_minutes: float) -> tuple[list, 
 
 
 def seed_label(run: Path) -> str:
-    """"seed S" for ppo.py's own run names ({env_id}__ppo__{seed}__{time}), else the name."""
+    """ "seed S" for ppo.py's own run names ({env_id}__ppo__{seed}__{time}), else the name."""
     parts = run.name.split("__")
     return f"seed {parts[2]}" if len(parts) >= 4 else run.name
 
@@ -88,7 +91,7 @@ def grid(runs: list[Path], out: Path, until_minutes: float, title: str | None):
         if tag == "eval/success_once":
             ax.set_ylim(-0.05, 1.05)
         ax.legend(loc="best", fontsize="small")
-    for ax in axes.flat[len(tasks):]:
+    for ax in axes.flat[len(tasks) :]:
         ax.axis("off")
     if title:
         fig.suptitle(title)

@@ -38,8 +38,11 @@ def run_episodes(agent, env, episodes: int, seed: int) -> list[dict[str, torch.T
             with torch.no_grad():
                 action = torch.clamp(agent.get_action(obs.float(), deterministic=True), *bounds)
             obs, _, _, _, info = env.step(action)
-            record = {k: v.view(-1)[0] for k, v in info.items() if torch.is_tensor(v) and v.numel() == 1
-                      and (v.dtype == torch.bool or v.is_floating_point())}
+            record = {
+                k: v.view(-1)[0]
+                for k, v in info.items()
+                if torch.is_tensor(v) and v.numel() == 1 and (v.dtype == torch.bool or v.is_floating_point())
+            }
             record.update(joint_speeds=env.unwrapped.agent.robot.get_qvel()[0].abs(), actions=action[0])
             for key, value in record.items():
                 steps.setdefault(key, []).append(value)
@@ -76,8 +79,11 @@ def main(argv=None):
     parser.add_argument("--control-mode", default=None, help="as the run was trained with (the task's default)")
     parser.add_argument("--episodes", type=int, default=8)
     parser.add_argument("--seed", type=int, default=1000, help="episode i is reset with seed + i")
-    parser.add_argument("--joints-when", default="is_obj_placed",
-                        help="the info entry at whose steps joint speeds and actions are summarised")
+    parser.add_argument(
+        "--joints-when",
+        default="is_obj_placed",
+        help="the info entry at whose steps joint speeds and actions are summarised",
+    )
     args = parser.parse_args(argv)
     torch.set_num_threads(1)
     env = make_env(args.env_id, args.control_mode)
@@ -89,8 +95,10 @@ def main(argv=None):
         print(path)
         episodes = run_episodes(agent, env, args.episodes, args.seed)
         for key, steps in stage_counts(episodes).items():
-            print(f"  {key:18s} {' '.join(f'{s:3d}' for s in steps)}   (held in {sum(s > 0 for s in steps)} of "
-                  f"{len(steps)})")
+            print(
+                f"  {key:18s} {' '.join(f'{s:3d}' for s in steps)}   (held in {sum(s > 0 for s in steps)} of "
+                f"{len(steps)})"
+            )
         for key, minima in float_minima(episodes).items():
             print(f"  {key:18s} {' '.join(f'{m:.3f}' for m in minima)}   (least in each episode)")
         if args.joints_when not in episodes[0]:
@@ -98,9 +106,11 @@ def main(argv=None):
             continue
         steps, speeds, actions = when_held(episodes, args.joints_when)
         if steps:
-            print(f"  at the {steps} steps {args.joints_when} held:\n"
-                  f"    median joint speed (rad/s) {' '.join(f'{v:5.2f}' for v in speeds.tolist())}\n"
-                  f"    mean action                {' '.join(f'{v:5.2f}' for v in actions.tolist())}")
+            print(
+                f"  at the {steps} steps {args.joints_when} held:\n"
+                f"    median joint speed (rad/s) {' '.join(f'{v:5.2f}' for v in speeds.tolist())}\n"
+                f"    mean action                {' '.join(f'{v:5.2f}' for v in actions.tolist())}"
+            )
     env.close()
 
 

@@ -34,7 +34,7 @@ def summarize(run_dir: Path, threshold: float, until_minutes: float = math.inf, 
     evals, sps = within_time(f"eval/{metric}"), within_time("charts/SPS")
     at_end = {e.step: e.value for e in scalars.get("eval/success_at_end", [])}
     hit = next((i for i, e in enumerate(evals) if e.value >= threshold), None)
-    after = evals[hit + 1:] if hit is not None else []
+    after = evals[hit + 1 :] if hit is not None else []
     return dict(
         run=run_dir.name,
         steps=sps[-1].step if sps else 0,
@@ -54,22 +54,33 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("runs", nargs="+", type=Path, help="run directories (runs/<run_name>)")
     parser.add_argument("--threshold", type=float, default=0.9, help="the eval metric's value to reach")
-    parser.add_argument("--metric", default="success_once",
-                        help="the eval metric (eval/METRIC): success_once, or return for a task with no success test")
-    parser.add_argument("--until-minutes", type=float, default=math.inf,
-                        help="ignore what the runs logged after this many minutes of wall time")
+    parser.add_argument(
+        "--metric",
+        default="success_once",
+        help="the eval metric (eval/METRIC): success_once, or return for a task with no success test",
+    )
+    parser.add_argument(
+        "--until-minutes",
+        type=float,
+        default=math.inf,
+        help="ignore what the runs logged after this many minutes of wall time",
+    )
     args = parser.parse_args()
     missing = [str(run) for run in args.runs if not run.is_dir()]
     if missing:  # TensorBoard's reader would end in a traceback
         parser.exit(1, f"error: no run directory {', '.join(missing)}; pass runs/<run_name> folders of ppo.py runs\n")
-    print(f"{'run':44s} {'steps':>9s} {'SPS':>6s} {'final':>5s} {'steps@thr':>9s} {'min@thr':>7s} {'end@thr':>7s} "
-          f"{'mean after':>10s} {'end after':>9s}")
+    print(
+        f"{'run':44s} {'steps':>9s} {'SPS':>6s} {'final':>5s} {'steps@thr':>9s} {'min@thr':>7s} {'end@thr':>7s} "
+        f"{'mean after':>10s} {'end after':>9s}"
+    )
     for run in args.runs:
         s = summarize(run, args.threshold, args.until_minutes, args.metric)
         hit = s["steps_to_threshold"] is not None
-        print(f"{s['run']:44s} {s['steps']:9d} {s['sps']:6.0f} {s['final_success']:5.2f} "
-              f"{s['steps_to_threshold'] if hit else '-':>9} {s['minutes_to_threshold'] if hit else math.nan:7.1f} "
-              f"{s['at_end_at_threshold']:7.2f} {s['mean_after']:10.2f} {s['at_end_after']:9.2f}")
+        print(
+            f"{s['run']:44s} {s['steps']:9d} {s['sps']:6.0f} {s['final_success']:5.2f} "
+            f"{s['steps_to_threshold'] if hit else '-':>9} {s['minutes_to_threshold'] if hit else math.nan:7.1f} "
+            f"{s['at_end_at_threshold']:7.2f} {s['mean_after']:10.2f} {s['at_end_after']:9.2f}"
+        )
         if s["evals_after"]:
             print(f"    evals after: {', '.join(f'{v:.2f}' for v in s['evals_after'])}")
 

@@ -24,8 +24,28 @@ from pathlib import Path
 ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import ppo  # noqa: E402
-RUN = ["--sim-backend", "cpu", "--num-envs", "2", "--env-workers", "2", "--num-steps", "20", "--total-timesteps", "40",
-       "--num-minibatches", "2", "--num-eval-envs", "2", "--eval-freq", "1", "--no-capture-video", "--exp-name", "t"]
+
+RUN = [
+    "--sim-backend",
+    "cpu",
+    "--num-envs",
+    "2",
+    "--env-workers",
+    "2",
+    "--num-steps",
+    "20",
+    "--total-timesteps",
+    "40",
+    "--num-minibatches",
+    "2",
+    "--num-eval-envs",
+    "2",
+    "--eval-freq",
+    "1",
+    "--no-capture-video",
+    "--exp-name",
+    "t",
+]
 
 
 def run_task(env_id: str, timeout: float) -> dict:
@@ -34,8 +54,14 @@ def run_task(env_id: str, timeout: float) -> dict:
     with tempfile.TemporaryDirectory() as cwd:
         start = time.time()
         try:
-            proc = subprocess.run([sys.executable, str(ROOT / "ppo.py"), "--env-id", env_id, *RUN], cwd=cwd,
-                                  stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)
+            proc = subprocess.run(
+                [sys.executable, str(ROOT / "ppo.py"), "--env-id", env_id, *RUN],
+                cwd=cwd,
+                stdin=subprocess.DEVNULL,
+                capture_output=True,
+                text=True,
+                timeout=timeout,
+            )
             rc, out = proc.returncode, proc.stdout + proc.stderr
         except subprocess.TimeoutExpired:
             rc, out = None, f"no exit within {timeout:g} s"
@@ -84,8 +110,9 @@ def main():
         else:
             row = run_task(env_id, opts.timeout)
         dims = [str(row[k][0]) if row[k] else "-" for k in ("obs", "act")]
-        rows.append(f"| {env_id} | {dims[0]} | {dims[1]} | {spec.max_episode_steps} | {row['result']} | "
-                    f"{row['seconds']:.0f} |")
+        rows.append(
+            f"| {env_id} | {dims[0]} | {dims[1]} | {spec.max_episode_steps} | {row['result']} | {row['seconds']:.0f} |"
+        )
         print(rows[-1], flush=True)
     if opts.markdown:
         opts.markdown.write_text("\n".join(rows) + "\n")

@@ -37,7 +37,9 @@ def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="PushCube-v1")
     parser.add_argument("--iterations", type=int, default=50, help="training iterations, each beside raw steps")
-    parser.add_argument("--raw-steps", type=int, default=800, help="env steps (all envs) of each raw kind per iteration")
+    parser.add_argument(
+        "--raw-steps", type=int, default=800, help="env steps (all envs) of each raw kind per iteration"
+    )
     parser.add_argument("ppo_flags", nargs="*", help="extra ppo.py flags (after --)")
     opts = parser.parse_args()
 
@@ -82,8 +84,13 @@ class GradModeEnv(gym.Wrapper):
 def grad_mode_pool(args, envs: "ppo.EnvWorkerPool"):
     """As many env workers as `envs` has, with the same envs each, but GradModeEnvs."""
     env_fns = [functools.partial(GradModeEnv, f) for f in ppo.cpu_env_fns(args, args.num_envs, for_eval=False)]
-    pool = ppo.EnvWorkerPool(env_fns, [args.seed + w for w in range(len(envs.groups))], args.env_worker_timeout,
-                             name="raw CPU env worker", norm_obs=args.norm_obs)
+    pool = ppo.EnvWorkerPool(
+        env_fns,
+        [args.seed + w for w in range(len(envs.groups))],
+        args.env_worker_timeout,
+        name="raw CPU env worker",
+        norm_obs=args.norm_obs,
+    )
     pool.reset(args.seed)
     return pool
 
@@ -91,8 +98,9 @@ def grad_mode_pool(args, envs: "ppo.EnvWorkerPool"):
 def report(opts, args, backend, device, envs, eval_envs, raw_envs):
     agent = ppo.Agent(envs, args.norm_obs).to(device)
     optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    buf = ppo.Rollout.empty(args.num_steps, args.num_envs, envs.single_observation_space.shape,
-                            envs.single_action_space.shape, device)
+    buf = ppo.Rollout.empty(
+        args.num_steps, args.num_envs, envs.single_observation_space.shape, envs.single_action_space.shape, device
+    )
     low, high = ppo.action_bounds(envs, device)
     random_actions = lambda n: low + (high - low) * torch.rand((n,) + low.shape, device=device)  # noqa: E731
     next_obs = envs.reset(seed=args.seed).to(device)
@@ -118,12 +126,25 @@ def report(opts, args, backend, device, envs, eval_envs, raw_envs):
         if (it - 1) % args.eval_freq == 0:
             timed("eval", lambda: eval_envs.evaluate(agent, args.num_eval_steps, args.seed))
         agent.eval()
-        next_obs, next_done, _, step_time = timed("rollout", lambda: envs.rollout(agent, buf, next_obs, next_done, args))
+        next_obs, next_done, _, step_time = timed(
+            "rollout", lambda: envs.rollout(agent, buf, next_obs, next_done, args)
+        )
         seconds["env_step"] += step_time
         with torch.no_grad():
-            advantages, returns = timed("rollout", lambda: ppo.compute_gae(
-                buf.rewards, buf.values, buf.dones, buf.final_values, agent.get_value(next_obs).view(-1), next_done,
-                args.gamma, args.gae_lambda, args.finite_horizon_gae))
+            advantages, returns = timed(
+                "rollout",
+                lambda: ppo.compute_gae(
+                    buf.rewards,
+                    buf.values,
+                    buf.dones,
+                    buf.final_values,
+                    agent.get_value(next_obs).view(-1),
+                    next_done,
+                    args.gamma,
+                    args.gae_lambda,
+                    args.finite_horizon_gae,
+                ),
+            )
         agent.train()
         torch.set_num_threads(update_threads)
         timed("update", lambda: ppo.ppo_update(agent, optimizer, buf, advantages, returns, args))
@@ -142,10 +163,13 @@ def report(opts, args, backend, device, envs, eval_envs, raw_envs):
     raw_steps = opts.iterations * raw_iters * args.num_envs
     train_time = seconds["rollout"] + seconds["update"] + seconds["eval"]
     raw_sps, train_sps = raw_steps / seconds["raw"], opts.iterations * args.batch_size / train_time
-    print(f"{args.env_id}, {args.num_envs} envs, {opts.iterations} iterations: raw simulator {raw_sps:.0f} SPS, ppo.py "
-          f"training {train_sps:.0f} SPS, ratio {train_sps / raw_sps:.2f}. Training time: rollout "
-          f"{seconds['rollout'] / train_time:.0%} (stepping the envs {seconds['env_step'] / train_time:.0%}), update "
-          f"{seconds['update'] / train_time:.0%}, evaluation {seconds['eval'] / train_time:.0%}")
+    print(
+        f"{args.env_id}, {args.num_envs} envs, {opts.iterations} iterations: raw simulator {raw_sps:.0f} SPS, ppo.py "
+        f"training {train_sps:.0f} SPS, ratio {train_sps / raw_sps:.2f}. Training time: rollout "
+        f"{seconds['rollout'] / train_time:.0%} (stepping the envs {seconds['env_step'] / train_time:.0%}), update "
+        f"{seconds['update'] / train_time:.0%}, evaluation {seconds['eval'] / train_time:.0%}"
+    )
+
 
 if __name__ == "__main__":
     main()
