@@ -152,7 +152,7 @@ class Args:
 
 
 # --------------------------------------------------------------------------------------------------------------- Agent
-def layer_init(layer, std=np.sqrt(2), bias_const=0.0):
+def layer_init(layer, std=2**0.5, bias_const=0.0):
     torch.nn.init.orthogonal_(layer.weight, std)
     torch.nn.init.constant_(layer.bias, bias_const)
     return layer
@@ -420,260 +420,161 @@ def evaluate(agent, eval_envs, num_eval_steps: int, device, seed: int) -> dict[s
 
 
 # ------------------------------------------------------------------------------------------------------------ Training
-def train(args: Args, run_dir: Path, envs, eval_envs, ckpt, device, backend):
+@dataclass
+class Learner:
+    """The policy, its optimizer, the rollout buffer and where training stands: what an iteration moves on."""
+
+    agent: Agent
+    optimizer: torch.optim.Optimizer
+    buf: Rollout
+    next_obs: torch.Tensor
+    next_done: torch.Tensor
+    iteration: int = 0  # completed iterations
+    global_step: int = 0  # their env steps
+
+
+@dataclass
+class IterationResult:
+    episode_stats: EpisodeStats
+    losses: dict
+    diverged: Optional[str]  # what became NaN or inf first, if anything
+    mean_l2_coef: float
+    rollout_time: float  # the rollout and GAE
+    env_step_time: float  # the envs' own share of the rollout
+    update_time: float
+
+
+def make_learner(args: Args, envs, ckpt: Optional[dict], device) -> Learner:
+    """A new agent and optimizer, with --checkpoint's weights or all of --resume's state; then the envs' first reset."""
     agent = Agent(envs, args.norm_obs).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel per step
-    completed, global_step = 0, 0  # completed iterations, and their env steps
-    if ckpt is not None:  # --checkpoint: the weights only, for a new run with a fresh optimizer
+    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)  # one kernel a step
+    iteration = global_step = 0
+    if ckpt is not None:
         load_agent(agent, ckpt, args.resume or args.checkpoint, envs)
     if args.resume:
-        completed, global_step = ckpt["iteration"], ckpt["global_step"]
+        iteration, global_step = ckpt["iteration"], ckpt["global_step"]
         if "optimizer" in ckpt:
             optimizer.load_state_dict(ckpt["optimizer"])
             optimizer.param_groups[0]["lr"] = args.learning_rate  # the saved one would override a new --learning-rate
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
-    if args.track and RANKS.main:
-        try:
-            import wandb
-        except ImportError:
-            fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
-        wandb.init(
-            project=args.wandb_project_name,
-            entity=args.wandb_entity,
-            sync_tensorboard=True,
-            config=vars(args),
-            name=run_dir.name,
-            save_code=True,
-        )
-    RANKS.print(
-        f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
-        f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
-        f"{completed + 1}..{args.num_iterations} of {args.batch_size} steps"
-    )
-    if args.resume and ckpt.get("ranks", 1) != RANKS.world:
-        RANKS.print(
-            f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
-            f"{envs.num_envs} of its {args.num_envs} envs each"
-        )
     RANKS.start_alike(agent)
-
-    obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
-    buf = Rollout.empty(args.num_steps, envs.num_envs, obs_shape, act_shape, device)
+    buf = Rollout.empty(
+        args.num_steps, envs.num_envs, envs.single_observation_space.shape, envs.single_action_space.shape, device
+    )
     # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
     next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
     next_done = torch.zeros(envs.num_envs, device=device)
-    eval_summary, start_time, start_step = "eval success_once nan", time.time(), global_step
+    return Learner(agent, optimizer, buf, next_obs, next_done, iteration, global_step)
+
+
+def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> IterationResult:
+    """One iteration: this step's learning rate and mean pull, a rollout, GAE, the PPO update on update_threads torch
+    threads, then the observation statistics. benchmarks/throughput.py times this very function."""
+    agent, optimizer, buf = learner.agent, learner.optimizer, learner.buf
+    if args.anneal_lr:  # what a fresh run of this --total-timesteps has at this step
+        optimizer.param_groups[0]["lr"] = (1.0 - learner.global_step / args.total_timesteps) * args.learning_rate
+    mean_l2_coef = args.mean_l2_coef + args.mean_l2_growth * learner.global_step / 1e6
+
+    rollout_start = time.time()
+    next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, learner.next_obs, learner.next_done, args)
+    with torch.no_grad():
+        next_value = agent.get_value(next_obs).view(-1)
+        advantages, returns = compute_gae(
+            buf.rewards,
+            buf.values,
+            buf.dones,
+            buf.final_values,
+            next_value,
+            next_done,
+            args.gamma,
+            args.gae_lambda,
+            args.finite_horizon_gae,
+        )
+    learner.next_obs, learner.next_done = next_obs, next_done
+    rollout_time = time.time() - rollout_start
+
+    update_start, rollout_threads = time.time(), torch.get_num_threads()
+    torch.set_num_threads(update_threads)  # CPU env workers sleep during the update: it may take every core
+    losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, replace(args, mean_l2_coef=mean_l2_coef))
+    torch.set_num_threads(rollout_threads)
+    if args.norm_obs:
+        agent.obs_norm.update(buf.obs.flatten(0, 1))
+    update_time = time.time() - update_start
+    return IterationResult(episode_stats, losses, diverged, mean_l2_coef, rollout_time, step_time, update_time)
+
+
+def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], device, backend: str):
+    learner = make_learner(args, envs, ckpt, device)
+    if args.track and RANKS.main:
+        start_wandb(args, run_dir)
+    announce_run(args, run_dir, envs, ckpt, learner, device, backend)
+    update_threads = RANKS.cores() if backend == "cpu" else torch.get_num_threads()
+    first_iteration = learner.iteration + 1
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
-    # CPU env workers share the cores with the rollout's inference but sleep during the update: it gets every core
-    rollout_threads = torch.get_num_threads()
-    update_threads = RANKS.cores() if backend == "cpu" else rollout_threads
-
-    def checkpoint(name, evaluated=False):
-        save_checkpoint(run_dir / name, agent, optimizer, args, global_step, completed, envs, evaluated)
-        return run_dir / name
-
-    def evaluate_and_checkpoint(name):  # on the main rank, which alone has eval envs
-        nonlocal eval_summary
-        if not RANKS.main:
-            return
-        metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed + global_step)
-        logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, global_step)
-        key = "success_once" if "success_once" in metrics or "return" not in metrics else "return"  # no success test
-        eval_summary = f"eval {key} {metrics.get(key, float('nan')):.2f}"
-        if args.save_model:
-            checkpoint(name, evaluated=True)
-
-    def stop_with_checkpoint(reason: str, code):
-        if RANKS.main:
-            path = checkpoint("last_ckpt.pt")
-            logger.write("close")
-            print(f"{reason}; saved the last completed iteration ({completed}) to {path}", file=sys.stderr)
-            print(f"resume with: {RANKS.launcher} {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
-        elif code == 1:  # this rank's own failure; a signal is reported by the main rank
-            print(f"error: {RANKS.tag}{reason}", file=sys.stderr)
-        sys.exit(code)
-
     # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
-    with Logger(run_dir, global_step + 1 if args.resume else None, RANKS.main) as logger, StopSignals() as stop:
-        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-        logger.write("add_text", "hyperparameters", "|param|value|\n|-|-|\n" + table)
+    with Logger(run_dir, learner.global_step + 1 if args.resume else None, RANKS.main) as logger, StopSignals() as stop:
+        record = RunRecord(args, run_dir, logger, learner, envs, eval_envs)
         try:
-            first_iteration = completed + 1
             for iteration in range(first_iteration, args.num_iterations + 1):
                 if (iteration - 1) % args.eval_freq == 0 and not (iteration == first_iteration and evaluated_already):
-                    evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
-                if args.anneal_lr:  # what a fresh run of this --total-timesteps has at this step
-                    optimizer.param_groups[0]["lr"] = (1.0 - global_step / args.total_timesteps) * args.learning_rate
-                step_args = replace(args, mean_l2_coef=args.mean_l2_coef + args.mean_l2_growth * global_step / 1e6)
-
-                rollout_start = time.time()
-                next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, next_obs, next_done, args)
-                with torch.no_grad():
-                    next_value = agent.get_value(next_obs).view(-1)
-                    advantages, returns = compute_gae(
-                        buf.rewards,
-                        buf.values,
-                        buf.dones,
-                        buf.final_values,
-                        next_value,
-                        next_done,
-                        args.gamma,
-                        args.gae_lambda,
-                        args.finite_horizon_gae,
-                    )
-                rollout_time = time.time() - rollout_start
-
-                update_start = time.time()
-                torch.set_num_threads(update_threads)
-                losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, step_args)
-                torch.set_num_threads(rollout_threads)
-                if args.norm_obs:
-                    agent.obs_norm.update(buf.obs.flatten(0, 1))
-                update_time = time.time() - update_start
+                    record.evaluate_and_checkpoint(f"ckpt_{iteration}.pt")
+                result = train_iteration(learner, envs, args, update_threads)
                 if eval_envs is not None:  # an idle eval worker's death would show only at the next evaluation
                     eval_envs.check_workers()
-                episode_stats, signum, diverged = RANKS.agree(episode_stats, stop.signum, diverged)
+                episode_stats, signum, diverged = RANKS.agree(result.episode_stats, stop.signum, result.diverged)
                 if diverged:
                     fail(
                         f"training diverged in iteration {iteration}: the {diverged} became NaN or inf; nothing of it "
                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
                         "--learning-rate or --reward-scale"
                     )
-                completed, global_step = iteration, global_step + args.batch_size
-
-                elapsed = time.time() - start_time
-                sps = int((global_step - start_step) / elapsed)
-                logger.scalars("train", episode_stats.means(), global_step)
-                logger.scalars("losses", losses, global_step)
-                logger.scalars(
-                    "charts",
-                    dict(learning_rate=optimizer.param_groups[0]["lr"], SPS=sps, mean_l2_coef=step_args.mean_l2_coef),
-                    global_step,
-                )
-                logger.scalars(
-                    "time",
-                    dict(rollout_time=rollout_time, env_step_time=step_time, update_time=update_time),
-                    global_step,
-                )
-                eta = elapsed / (iteration - first_iteration + 1) * (args.num_iterations - iteration)
-                RANKS.print(
-                    f"iter {iteration}/{args.num_iterations} | step {global_step} | SPS {sps} | "
-                    f"{eval_summary} | ETA {datetime.timedelta(seconds=int(eta))}"
-                )
+                learner.iteration, learner.global_step = iteration, learner.global_step + args.batch_size
+                record.log_iteration(result, episode_stats)
                 if signum is not None:
-                    stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
+                    record.stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
         except EnvWorkerError as e:
-            stop_with_checkpoint(str(e), 1)
-        evaluate_and_checkpoint("final_ckpt.pt")
-    took = datetime.timedelta(seconds=int(time.time() - start_time))
-    RANKS.print(
-        f"done: {global_step} steps in {took}, {eval_summary}"
-        + (f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else "")
-    )
+            record.stop_with_checkpoint(str(e), 1)
+        record.evaluate_and_checkpoint("final_ckpt.pt")
+    record.print_done()
 
 
 # ---------------------------------------------------------------------------------------------------------------- main
 def main(argv: Optional[list[str]] = None):
-    import tyro
-
-    argv = sys.argv[1:] if argv is None else argv
-    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `ppo.py --help | head` ends quietly, as a Unix tool does
-    args = tyro.cli(Args, args=argv)
-    signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # Python's own: a dead env worker's pipe raises, not kills
-    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # GitPython, which ManiSkill imports, wants a git executable
-    given = flags_given(argv)
-    ckpt = load_checkpoint(args.resume) if args.resume else None
-    if args.resume:
-        args = resumed_args(args, given, ckpt, args.resume)
-        given = {f.name for f in fields(Args)}  # the run's presets were applied when it started
-    args, backend = resolve_args(args, torch.cuda.is_available(), frozenset(given))
-    if args.evaluate and RANKS.world > 1:
-        fail("--evaluate runs in one process: run it without torchrun")
-    if args.resume:  # the run goes on from its step with the batches that fit, whatever their size now
-        args.num_iterations = ckpt["iteration"] + (args.total_timesteps - ckpt["global_step"]) // args.batch_size
-        if args.num_iterations <= ckpt["iteration"]:
-            fail(
-                f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps {args.total_timesteps} "
-                f"steps, with no room for a batch of {args.batch_size}; pass a larger --total-timesteps to go on"
-            )
-    envs = eval_envs = run_dir = None
-    try:
-        # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it takes effect once the envs exist
-        with StopSignals(until="once the envs are built") as stop:
-            check_task(args)
-            if args.checkpoint:
-                ckpt = load_checkpoint(args.checkpoint)
-            device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
-            RANKS.start(device, args.rank_timeout)
+    args, backend, ckpt = parse_command_line(sys.argv[1:] if argv is None else argv)
+    run_dir = None
+    with contextlib.ExitStack() as opened:  # the envs close, then the torchrun job ends, however main ends
+        opened.callback(RANKS.stop)
+        try:
+            # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it waits for the envs
+            with StopSignals(until="once the envs are built") as stop:
+                check_task(args)
+                if args.checkpoint:
+                    ckpt = load_checkpoint(args.checkpoint)
+                device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
+                RANKS.start(device, args.rank_timeout)
+                run_dir = check_outputs(args)
+                check_vulkan()
+                check_assets(args.env_id)
+                seed_everything(args, backend)
+                envs, eval_envs = open_envs(args, backend, run_dir, device, opened)
+            if stop.signum is not None:
+                print(
+                    f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
+                    f"{nothing_lost(run_dir)}",
+                    file=sys.stderr,
+                )
+                sys.exit(128 + stop.signum)
             if args.evaluate:
-                trajectory = eval_output_dir(args) / "trajectory.h5"
-                if args.save_trajectory and trajectory.exists():
-                    fail(
-                        f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
-                        "--no-save-trajectory"
-                    )
-                check_writable(trajectory.parent)
-            else:
-                run_dir = run_directory(args)
-                check_writable(run_dir)
-            check_vulkan()
-            check_assets(args.env_id)
-
-            random.seed(args.seed)
-            np.random.seed(args.seed)
-            torch.manual_seed(args.seed)
-            torch.backends.cudnn.deterministic = args.torch_deterministic
-            # NaNs are caught after each update by the divergence check; validating every distribution only costs time
-            torch.distributions.Distribution.set_default_validate_args(False)
-            if backend == "cpu":
-                torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
-
-            if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
-                videos = run_dir / "train_videos" / (f"rank{RANKS.rank}" if RANKS.world > 1 else "")
-                train_videos = dict(output_dir=videos, save_video=True, save_trajectory=False)
-                envs = make_envs(
-                    args,
-                    backend,
-                    args.num_envs // RANKS.world,
-                    device,
-                    for_eval=False,
-                    record=train_videos if args.save_train_video_freq else None,
-                )
-            if RANKS.main:  # the other ranks of a torchrun job train only
-                trajectories = args.evaluate and args.save_trajectory
-                eval_dir = eval_output_dir(args) if args.evaluate else run_dir / "videos"
-                eval_videos = dict(output_dir=eval_dir, save_video=args.capture_video, save_trajectory=trajectories)
-                eval_envs = make_envs(
-                    args,
-                    backend,
-                    args.num_eval_envs,
-                    device,
-                    for_eval=True,
-                    record=eval_videos if args.capture_video or trajectories else None,
-                )
-        if stop.signum is not None:
-            print(
-                f"error: interrupted by {signal.Signals(stop.signum).name} before training began; "
-                f"{nothing_lost(run_dir)}",
-                file=sys.stderr,
-            )
-            sys.exit(128 + stop.signum)
-        if args.evaluate:
-            return run_evaluation_only(args, eval_envs, ckpt, device)
-        train(args, run_dir, envs, eval_envs, ckpt, device, backend)
-    except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
-        print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
-        sys.exit(128 + signal.SIGINT)
-    except (EnvWorkerError, RankError) as e:  # another rank's own error, or torchrun's report, names that rank
-        fail(str(e), every_rank=True)
-    except WriteError as e:
-        fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
-    finally:
-        for e in (envs, eval_envs):
-            if e is not None:
-                e.close()
-        RANKS.stop()
+                return run_evaluation_only(args, eval_envs, ckpt, device)
+            train(args, run_dir, envs, eval_envs, ckpt, device, backend)
+        except KeyboardInterrupt:  # before training began, or a second Ctrl-C during it
+            print(f"error: interrupted: stopped at once; {nothing_lost(run_dir)}", file=sys.stderr)
+            sys.exit(128 + signal.SIGINT)
+        except (EnvWorkerError, RankError) as e:  # another rank's own error, or torchrun's report, names that rank
+            fail(str(e), every_rank=True)
+        except WriteError as e:
+            fail(f"{e}; the last good checkpoint is {latest_checkpoint(run_dir) or 'none'}" if run_dir else str(e))
 
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
@@ -720,6 +621,7 @@ TASK_SETTINGS = {
     "RollBall-v1": dict(cpu=ROLL_BALL, gpu=dict(UPSTREAM_GPU, **ROLL_BALL, total_timesteps=20_000_000)),
     "TwoRobotPickCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=20_000_000)),
 }
+COMPUTED_ARGS = ("batch_size", "minibatch_size", "num_iterations")  # derived by resolve_args
 MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
@@ -741,26 +643,79 @@ def cpu_default_num_envs(num_eval_envs: int) -> int:
     return max(1, min(8 * cores, by_memory, 64))
 
 
-def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset()) -> tuple[Args, str]:
-    """Pick the backend, fill the task's settings and the backend's preset where the command line (`given`) left a
-    field at its default, derive the batch sizes and reject bad flags before any env exists."""
-    if args.sim_backend == "gpu" and not cuda_available:
+def parse_command_line(argv: list[str]) -> tuple[Args, str, Optional[dict]]:
+    """The run's Args and backend, from the command line and, with --resume, its checkpoint (returned too)."""
+    import tyro
+
+    signal.signal(signal.SIGPIPE, signal.SIG_DFL)  # `ppo.py --help | head` ends quietly, as a Unix tool does
+    cli = tyro.cli(Args, args=argv)
+    signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # Python's own: a dead env worker's pipe raises, not kills
+    os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # GitPython, which ManiSkill imports, wants a git executable
+    ckpt = load_checkpoint(cli.resume) if cli.resume else None
+    args, backend = resolve_args(cli, torch.cuda.is_available(), frozenset(flags_given(argv)), ckpt)
+    return args, backend, ckpt
+
+
+def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optional[dict] = None) -> tuple[Args, str]:
+    """Each field takes the first value, other than None, of: the command line (a flag in `given`, or a value other
+    than the default), the checkpoint's args on --resume, the task's entry in TASK_SETTINGS, the backend's preset, the
+    dataclass default. Then the sizes are derived and bad values refused, before any env exists."""
+    defaults = {f.name: f.default for f in fields(Args) if f.name not in COMPUTED_ARGS}
+    flags = {k: getattr(cli, k) for k, default in defaults.items() if k in given or getattr(cli, k) != default}
+    saved = saved_args(cli, ckpt, defaults) if cli.resume else {}
+    first = defaults | saved | flags  # what picks the backend and the task
+    backend = pick_backend(first["sim_backend"], first["cuda"], cuda_available)
+    cpu_envs = cpu_default_num_envs(first["num_eval_envs"]) * RANKS.nodes  # --num-envs counts every rank's envs
+    preset = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
+    task = TASK_SETTINGS.get(first["env_id"], {}).get(backend, {})
+    layers = dict(flag=flags, checkpoint=saved, task=task, preset=preset, default=defaults)
+    source = {k: next((name for name, got in layers.items() if got.get(k) is not None), "default") for k in defaults}
+    args = Args(**{k: layers[source[k]][k] for k in defaults})
+    if cli.resume:
+        args.checkpoint = None  # the resumed run's --checkpoint only started it
+    check_args(args, backend)
+    derive_sizes(args, ckpt)
+    applied = {
+        name: ", ".join(f"{k}={v}" for k, v in layer.items() if source[k] == name) for name, layer in layers.items()
+    }
+    if applied["preset"] or applied["task"]:
+        own = f"; {args.env_id}'s own: {applied['task']}" if applied["task"] else ""
+        print(f"{backend.upper()} simulation preset: {applied['preset'] or 'none'}{own}")
+    if cli.resume:
+        changed = ", ".join(f"{k}={v}" for k, v in flags.items() if k != "resume")
+        print(f"resumed with the args of {cli.resume}" + (f", and from the command line {changed}" if changed else ""))
+    return args, backend
+
+
+def saved_args(cli: Args, ckpt: dict, defaults: dict) -> dict:
+    """--resume's layer: every field of the checkpoint's args (one it predates: the default that run trained with)."""
+    if cli.checkpoint or cli.evaluate:
+        fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
+    if "args" not in ckpt or "iteration" not in ckpt:
+        fail(
+            f"checkpoint {cli.resume} holds no training state to resume (a bare state_dict?); start a new run from it "
+            f"with --checkpoint {cli.resume}"
+        )
+    saved = defaults | {"mean_l2_coef": 0.0} | ckpt["args"]  # runs checkpointed before the penalty trained without it
+    return {k: v for k, v in saved.items() if k in defaults}
+
+
+def pick_backend(sim_backend: str, cuda: bool, cuda_available: bool) -> str:
+    """auto: GPU simulation where CUDA is available and --cuda allows it, else CPU."""
+    if sim_backend == "gpu" and not cuda_available:
         fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
-    backend = args.sim_backend if args.sim_backend != "auto" else ("gpu" if cuda_available and args.cuda else "cpu")
-    gpus = torch.cuda.device_count() if cuda_available and args.cuda else 0
+    gpus = torch.cuda.device_count() if cuda_available and cuda else 0
     if RANKS.world > 1 and 0 < gpus < RANKS.local_world:  # local rank r trains on GPU r
         fail(
             f"this node has {gpus} GPU(s) for the {RANKS.local_world} ranks torchrun started on it; pass "
             f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU",
             every_rank=True,
         )
-    cpu_envs = cpu_default_num_envs(args.num_eval_envs) * RANKS.nodes  # --num-envs counts every rank's envs
-    defaults = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
-    unset = {f.name for f in fields(Args) if f.name not in given and getattr(args, f.name) == f.default}
-    task = {k: v for k, v in TASK_SETTINGS.get(args.env_id, {}).get(backend, {}).items() if k in unset}
-    values = {k: v for k, v in defaults.items() if k in unset or getattr(args, k) is None} | task
-    preset = [f"{k}={v}" for k, v in values.items() if k not in task]
-    args = replace(args, **values)
+    return sim_backend if sim_backend != "auto" else ("gpu" if cuda_available and cuda else "cpu")
+
+
+def check_args(args: Args, backend: str):
+    """Refuses values no run can use, in one line naming the flag."""
     counts = (
         "num_envs",
         "num_eval_envs",
@@ -770,12 +725,12 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         "num_minibatches",
         "update_epochs",
         "eval_freq",
-    )  # env_workers may stay None: one per core
+    )
     checks = [
-        (counts, lambda v: v is None or v >= 1, "at least 1"),
+        (counts, lambda v: v is None or v >= 1, "at least 1"),  # env_workers may stay None: one per core
         (("env_worker_timeout", "rank_timeout"), lambda v: v > 0, "a positive number of seconds"),
-        (("mean_l2_coef", "mean_l2_growth"), lambda v: v >= 0, "0 (off) or positive"),
-    ]  # < 0 would reward drift
+        (("mean_l2_coef", "mean_l2_growth"), lambda v: v >= 0, "0 (off) or positive"),  # < 0 would reward drift
+    ]
     for names, ok, what in checks:
         for name in names:
             if not ok(getattr(args, name)):
@@ -784,8 +739,14 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
+    if args.evaluate and RANKS.world > 1:
+        fail("--evaluate runs in one process: run it without torchrun")
     if backend == "gpu":
         check_gpu_reconfiguration(args)
+
+
+def derive_sizes(args: Args, ckpt: Optional[dict]):
+    """The batch, minibatch and last iteration; a resumed run goes on from its step with the batches that fit."""
     args.batch_size = args.num_envs * args.num_steps
     if not args.evaluate and args.total_timesteps < args.batch_size:
         fail(
@@ -804,10 +765,13 @@ def resolve_args(args: Args, cuda_available: bool, given: frozenset = frozenset(
         )
     args.minibatch_size = args.batch_size // args.num_minibatches
     args.num_iterations = args.total_timesteps // args.batch_size
-    own = f"; {args.env_id}'s own: " + ", ".join(f"{k}={v}" for k, v in task.items()) if task else ""
-    if preset or task:
-        print(f"{backend.upper()} simulation preset: {', '.join(preset) or 'none'}{own}")
-    return args, backend
+    if args.resume:
+        args.num_iterations = ckpt["iteration"] + (args.total_timesteps - ckpt["global_step"]) // args.batch_size
+        if args.num_iterations <= ckpt["iteration"]:
+            fail(
+                f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps {args.total_timesteps} "
+                f"steps, with no room for a batch of {args.batch_size}; pass a larger --total-timesteps to go on"
+            )
 
 
 def check_gpu_reconfiguration(args: Args):
@@ -830,23 +794,6 @@ def flags_given(argv: list[str]) -> set[str]:
     names = {f.name for f in fields(Args)}
     flags = {token[2:].split("=")[0].replace("-", "_") for token in argv if token.startswith("--")}
     return {flag[3:] if flag.startswith("no_") and flag[3:] in names else flag for flag in flags} & names
-
-
-def resumed_args(cli: Args, given: set[str], ckpt: dict, path: str) -> Args:
-    """The checkpoint's args, overridden by the flags given on this command line."""
-    if cli.checkpoint or cli.evaluate:
-        fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
-    if "args" not in ckpt or "iteration" not in ckpt:
-        fail(
-            f"checkpoint {path} holds no training state to resume (a bare state_dict?); start a new run from it with "
-            f"--checkpoint {path}"
-        )
-    names = {f.name for f in fields(Args)} - {"batch_size", "minibatch_size", "num_iterations"}
-    saved = {"mean_l2_coef": 0.0, **ckpt["args"]}  # runs checkpointed before the penalty existed trained without it
-    given_values = {name: getattr(cli, name) for name in given & names}
-    args = Args(**{k: v for k, v in saved.items() if k in names} | given_values)
-    args.resume, args.checkpoint = cli.resume, None
-    return args
 
 
 def check_assets(env_id: str):
@@ -961,7 +908,53 @@ def check_task(args: Args):
         )
 
 
+def check_outputs(args: Args) -> Optional[Path]:
+    """The run directory (None for --evaluate, which writes test_videos/ beside its checkpoint), proved writable."""
+    if args.evaluate:
+        trajectory = eval_output_dir(args) / "trajectory.h5"
+        if args.save_trajectory and trajectory.exists():
+            fail(
+                f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
+                "--no-save-trajectory"
+            )
+        check_writable(trajectory.parent)
+        return None
+    run_dir = run_directory(args)
+    check_writable(run_dir)
+    return run_dir
+
+
+def seed_everything(args: Args, backend: str):
+    random.seed(args.seed)
+    np.random.seed(args.seed)
+    torch.manual_seed(args.seed)
+    torch.backends.cudnn.deterministic = args.torch_deterministic
+    # NaNs are caught after each update by the divergence check; validating every distribution only costs time
+    torch.distributions.Distribution.set_default_validate_args(False)
+    if backend == "cpu":
+        torch.set_num_threads(1)  # more intra-op threads only fight the env worker processes for the cores
+
+
 # -------------------------------------------------------------------------------------------------------- Environments
+def open_envs(args: Args, backend: str, run_dir: Optional[Path], device, opened: contextlib.ExitStack) -> tuple:
+    """The training envs (none for --evaluate) and, on the main rank, the eval envs; `opened` closes them."""
+    envs = eval_envs = None
+    if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
+        videos = run_dir / "train_videos" / (f"rank{RANKS.rank}" if RANKS.world > 1 else "")
+        record = dict(output_dir=videos, save_video=True, save_trajectory=False) if args.save_train_video_freq else None
+        envs = make_envs(args, backend, args.num_envs // RANKS.world, device, for_eval=False, record=record)
+        opened.callback(envs.close)
+    if RANKS.main:  # the other ranks of a torchrun job train only
+        trajectories = args.evaluate and args.save_trajectory
+        eval_dir = eval_output_dir(args) if args.evaluate else run_dir / "videos"
+        record = dict(output_dir=eval_dir, save_video=args.capture_video, save_trajectory=trajectories)
+        eval_envs = make_envs(
+            args, backend, args.num_eval_envs, device, True, record if record["save_video"] or trajectories else None
+        )
+        opened.callback(eval_envs.close)
+    return envs, eval_envs
+
+
 def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, record: Optional[dict] = None):
     """Training or eval envs behind one interface: in this process (LocalEnvs) or in CPU env workers (EnvWorkerPool)."""
     from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
@@ -1104,10 +1097,6 @@ class LocalEnvs:
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
         return evaluate(agent, self.envs, num_eval_steps, self.device, seed)
 
-    def raw_step(self, actions) -> tuple:
-        """One step with no bookkeeping, for benchmarks: observations, rewards, terminations, truncations."""
-        return self.envs.step(actions)[:4]
-
     def check_workers(self):
         """Nothing to check: these envs live in this process."""
 
@@ -1163,7 +1152,7 @@ class EnvWorkerPool:
         self.groups = [slice(w * per_worker, (w + 1) * per_worker) for w in range(len(torch_seeds))]
         self.num_envs, self.timeout, self.name, self.failed = len(env_fns), timeout, name, False
         self.pipes, self.processes = [], []
-        for group, seed in zip(self.groups, torch_seeds):
+        for group, seed in zip(self.groups, torch_seeds, strict=True):
             pipe, child_pipe = context.Pipe()
             process = context.Process(target=env_worker, args=(child_pipe, env_fns[group], seed, norm_obs), daemon=True)
             process.start()
@@ -1172,50 +1161,42 @@ class EnvWorkerPool:
             self.processes.append(process)
         self.pending = set(range(len(self.groups)))  # workers whose answer is still to be read
         try:
-            spaces = self._answers()
+            spaces = self._answers()[0]
         except BaseException:
             self.close()
             raise
-        self.single_observation_space, self.single_action_space = spaces[0]
+        self.single_observation_space, self.single_action_space = spaces.observation, spaces.action
 
     def reset(self, seed: int) -> torch.Tensor:
-        self._send([("reset", seed + group.start) for group in self.groups])  # env i: seed + i
+        self._send([Reset(seed + group.start) for group in self.groups])  # env i: seed + i
         return torch.from_numpy(np.concatenate(self._answers()))
 
     def rollout(self, agent, buf, next_obs, next_done, args: Args):
         """collect_rollout in every worker at once, each over its own envs, into `buf`. The workers' seeds come from
         the trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
-        state, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
+        policy, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
+        obs, done = next_obs.cpu().numpy(), next_done.cpu().numpy()
         self._send(
-            [
-                ("rollout", (state, next_obs[group].cpu().numpy(), next_done[group].cpu().numpy(), args, seed))
-                for group, seed in zip(self.groups, seeds)
-            ]
+            [RunRollout(policy, obs[g], done[g], args, seed) for g, seed in zip(self.groups, seeds, strict=True)]
         )
         next_obs, next_done, stats, step_times = next_obs.clone(), next_done.clone(), EpisodeStats(), []
-        for group, (parts, obs, done, sums, count, step_time) in zip(self.groups, self._answers()):
-            for name, value in parts.items():
+        for group, share in zip(self.groups, self._answers(), strict=True):
+            for name, value in share.buf.items():
                 getattr(buf, name)[:, group] = torch.from_numpy(value)
-            next_obs[group], next_done[group] = torch.from_numpy(obs), torch.from_numpy(done)
-            stats.sums.update(sums)
-            stats.count += count
-            step_times.append(step_time)
+            next_obs[group], next_done[group] = torch.from_numpy(share.next_obs), torch.from_numpy(share.next_done)
+            stats.sums.update(share.stat_sums)
+            stats.count += share.stat_count
+            step_times.append(share.step_time)
         return next_obs, next_done, stats, float(np.mean(step_times))
 
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
         """evaluate() in every worker at once on its own envs (env i reset with seed + i): all their episodes' means."""
-        self._send([("evaluate", (policy_state(agent), num_eval_steps, seed + group.start)) for group in self.groups])
+        self._send([Evaluate(policy_state(agent), num_eval_steps, seed + group.start) for group in self.groups])
         results = self._answers(self.timeout * max(1.0, num_eval_steps / 100))  # a rollout's time per 100 steps
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
-        return dict(
-            {k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys}, num_episodes=total
-        )
-
-    def raw_step(self, actions) -> tuple:
-        """One step of every worker's envs, waiting for all, for benchmarks: obs, rewards, terminations, truncations."""
-        self._send([("raw_step", actions[group].cpu().numpy()) for group in self.groups])
-        return tuple(torch.from_numpy(np.concatenate(parts)) for parts in zip(*self._answers()))
+        means = {k: sum(r[k] * r["num_episodes"] for r in results if k in r) / total for k in keys}
+        return dict(means, num_episodes=total)
 
     def check_workers(self):
         """Raises the EnvWorkerError of a worker that died while it had nothing to do."""
@@ -1235,13 +1216,13 @@ class EnvWorkerPool:
         timeout, answers = timeout or self.timeout, []
         for worker, pipe in enumerate(self.pipes):
             try:
-                status, result = pipe.recv() if pipe.poll(timeout) else ("hung", None)
+                reply = pipe.recv() if pipe.poll(timeout) else None  # None: it hung or died, as _failure finds
             except (EOFError, OSError):
-                status, result = "died", None
-            if status != "ok":
-                raise self._failure(worker, result, timeout)
+                reply = None
+            if reply is None or reply.error is not None:
+                raise self._failure(worker, reply and reply.error, timeout)
             self.pending.discard(worker)
-            answers.append(result)
+            answers.append(reply.result)
         return answers
 
     def _failure(self, worker: int, error: Optional[str], timeout: Optional[float] = None) -> EnvWorkerError:
@@ -1260,7 +1241,7 @@ class EnvWorkerPool:
         if not (self.failed or self.pending):
             for pipe in self.pipes:
                 with contextlib.suppress(OSError):
-                    pipe.send(("close", None))
+                    pipe.send(Close())
             for process in self.processes:
                 process.join(self.timeout)
         for process in self.processes:
@@ -1272,10 +1253,82 @@ class EnvWorkerPool:
         self.pipes, self.processes = [], []
 
 
+# What the trainer and a worker send each other: numpy arrays, not tensors, which would cross as lasting shared memory.
+# Each command carries what it needs and answers with the worker's envs and its copy of the policy.
+@dataclass
+class Reset:
+    seed: int  # env j of the worker: seed + j
+
+    def answer(self, envs: LocalEnvs, agent) -> np.ndarray:
+        return envs.reset(self.seed).numpy()
+
+
+@dataclass
+class RunRollout:
+    policy: dict[str, np.ndarray]
+    next_obs: np.ndarray
+    next_done: np.ndarray
+    args: Args
+    seed: int  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
+
+    def answer(self, envs: LocalEnvs, agent) -> "RolloutShare":
+        load_policy(agent, self.policy)
+        torch.manual_seed(self.seed)
+        obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
+        buf = Rollout.empty(self.args.num_steps, envs.num_envs, obs_shape, act_shape, envs.device)
+        next_obs, next_done = torch.from_numpy(self.next_obs), torch.from_numpy(self.next_done)
+        next_obs, next_done, stats, step_time = envs.rollout(agent, buf, next_obs, next_done, self.args)
+        columns = {f.name: getattr(buf, f.name).numpy() for f in fields(buf)}
+        sums = {k: float(v) for k, v in stats.sums.items()}
+        return RolloutShare(columns, next_obs.numpy(), next_done.numpy(), sums, int(stats.count), step_time)
+
+
+@dataclass
+class Evaluate:
+    policy: dict[str, np.ndarray]
+    num_eval_steps: int
+    seed: int
+
+    def answer(self, envs: LocalEnvs, agent) -> dict[str, float]:
+        load_policy(agent, self.policy)
+        return envs.evaluate(agent, self.num_eval_steps, self.seed)
+
+
+@dataclass
+class Close:
+    """The worker closes its envs (RecordEpisode saves its files then) and exits."""
+
+
+@dataclass
+class RolloutShare:
+    """A worker's rollout: its envs' columns of each Rollout field, where they stand after it, their episode stats."""
+
+    buf: dict[str, np.ndarray]
+    next_obs: np.ndarray
+    next_done: np.ndarray
+    stat_sums: dict[str, float]
+    stat_count: int
+    step_time: float
+
+
+@dataclass
+class Spaces:
+    observation: gym.Space
+    action: gym.Space
+
+
+@dataclass
+class Reply:
+    """A worker's answer: a command's result, or the error that ends the worker."""
+
+    result: object = None
+    error: Optional[str] = None
+
+
 @torch.inference_mode()  # ManiSkill steps with many small tensor ops: no autograd bookkeeping for them
 def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
-    """A CPU env worker: builds its envs, sends their spaces, answers commands with ("ok", numpy arrays) until "close";
-    on an exception it answers ("error", what was raised) and exits."""
+    """A CPU env worker: builds its envs, replies with their Spaces, then answers each command until Close; an
+    exception is its last reply."""
     for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops the workers
         signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)  # the other workers have the other cores
@@ -1285,48 +1338,24 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     try:
         envs = LocalEnvs(CPUEnvs(env_fns), torch.device("cpu"))
         agent = Agent(envs, norm_obs)  # the copy of the policy, made once: making it draws from the RNG
-        pipe.send(("ok", (envs.single_observation_space, envs.single_action_space)))
-        while (message := pipe.recv())[0] != "close":
-            pipe.send(("ok", answer(envs, agent, *message)))
+        pipe.send(Reply(Spaces(envs.single_observation_space, envs.single_action_space)))
+        while not isinstance(message := pipe.recv(), Close):
+            pipe.send(Reply(message.answer(envs, agent)))
     except Exception as e:  # EOFError included: the trainer is gone
         with contextlib.suppress(OSError):
-            pipe.send(("error", f"{type(e).__name__}: {e}"))
+            pipe.send(Reply(error=f"{type(e).__name__}: {e}"))
     finally:
         if envs is not None:
             envs.close()
 
 
-def answer(envs: LocalEnvs, agent, command: str, data):
-    """A worker's answer to one command in numpy arrays and floats (tensors would cross the pipe as lasting memory)."""
-    if command == "reset":
-        return envs.reset(data).numpy()
-    if command == "raw_step":
-        return tuple(x.numpy() for x in envs.raw_step(torch.from_numpy(data)))
-    state, *data = data
-    agent.load_state_dict({k: torch.from_numpy(v) for k, v in state.items()})
-    if command == "evaluate":
-        return envs.evaluate(agent, *data)
-    next_obs, next_done, args, seed = data  # "rollout", the one command left
-    torch.manual_seed(seed)  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
-    buf = Rollout.empty(
-        args.num_steps, envs.num_envs, envs.single_observation_space.shape, envs.single_action_space.shape, envs.device
-    )
-    next_obs, next_done, stats, step_time = envs.rollout(
-        agent, buf, torch.from_numpy(next_obs), torch.from_numpy(next_done), args
-    )
-    return (
-        {f.name: getattr(buf, f.name).numpy() for f in fields(buf)},
-        next_obs.numpy(),
-        next_done.numpy(),
-        {k: float(v) for k, v in stats.sums.items()},
-        int(stats.count),
-        step_time,
-    )
-
-
 def policy_state(agent) -> dict[str, np.ndarray]:
     """The agent's weights as numpy arrays, to send to the CPU env workers."""
     return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
+
+
+def load_policy(agent, policy: dict[str, np.ndarray]):
+    agent.load_state_dict({k: torch.from_numpy(v) for k, v in policy.items()})
 
 
 def start_fork_server():
@@ -1478,6 +1507,115 @@ def merge_env_trajectories(out: Path):
         part.with_suffix(".json").unlink()
         if not any(part.parent.iterdir()):
             part.parent.rmdir()
+
+
+def start_wandb(args: Args, run_dir: Path):
+    try:
+        import wandb
+    except ImportError:
+        fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
+    wandb.init(
+        project=args.wandb_project_name,
+        entity=args.wandb_entity,
+        sync_tensorboard=True,
+        config=vars(args),
+        name=run_dir.name,
+        save_code=True,
+    )
+
+
+def announce_run(args: Args, run_dir: Path, envs, ckpt: Optional[dict], learner, device, backend: str):
+    RANKS.print(
+        f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
+        f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
+        f"{learner.iteration + 1}..{args.num_iterations} of {args.batch_size} steps"
+    )
+    if args.resume and ckpt.get("ranks", 1) != RANKS.world:
+        RANKS.print(
+            f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
+            f"{envs.num_envs} of its {args.num_envs} envs each"
+        )
+
+
+class RunRecord:
+    """What a run leaves on its main rank: TensorBoard scalars, progress lines, checkpoints, and on an early stop the
+    last checkpoint with the command that resumes it."""
+
+    def __init__(self, args: Args, run_dir: Path, logger: "Logger", learner, envs, eval_envs):
+        self.args, self.run_dir, self.logger = args, run_dir, logger
+        self.learner, self.envs, self.eval_envs = learner, envs, eval_envs
+        self.eval_summary, self.totals = "eval success_once nan", Counter()  # totals: upstream's time/total_* tags
+        self.start_time, self.start_step, self.start_iteration = time.time(), learner.global_step, learner.iteration
+        table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
+        logger.write("add_text", "hyperparameters", "|param|value|\n|-|-|\n" + table)
+
+    def checkpoint(self, name: str, evaluated: bool = False) -> Path:
+        learner, path = self.learner, self.run_dir / name
+        save_checkpoint(
+            path,
+            learner.agent,
+            learner.optimizer,
+            self.args,
+            learner.global_step,
+            learner.iteration,
+            self.envs,
+            evaluated,
+        )
+        return path
+
+    def evaluate_and_checkpoint(self, name: str):
+        if not RANKS.main:  # the main rank alone has eval envs
+            return
+        step, start = self.learner.global_step, time.time()
+        metrics = self.eval_envs.evaluate(self.learner.agent, self.args.num_eval_steps, seed=self.args.seed + step)
+        eval_time = time.time() - start
+        self.totals["eval_time"] += eval_time
+        self.logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, step)
+        self.logger.scalars("time", dict(eval_time=eval_time), step)
+        key = "success_once" if "success_once" in metrics or "return" not in metrics else "return"  # no success test
+        self.eval_summary = f"eval {key} {metrics.get(key, float('nan')):.2f}"
+        if self.args.save_model:
+            self.checkpoint(name, evaluated=True)
+
+    def log_iteration(self, result: "IterationResult", episode_stats: EpisodeStats):
+        args, step, iteration = self.args, self.learner.global_step, self.learner.iteration
+        elapsed = time.time() - self.start_time
+        sps = int((step - self.start_step) / elapsed)
+        self.totals.update(rollout_time=result.rollout_time, update_time=result.update_time)
+        lr = self.learner.optimizer.param_groups[0]["lr"]
+        self.logger.scalars("train", episode_stats.means(), step)
+        self.logger.scalars("losses", result.losses, step)
+        self.logger.scalars("charts", dict(learning_rate=lr, SPS=sps, mean_l2_coef=result.mean_l2_coef), step)
+        times = dict(
+            rollout_time=result.rollout_time,
+            env_step_time=result.env_step_time,
+            update_time=result.update_time,
+            step=step,
+            rollout_fps=args.batch_size / result.rollout_time,
+        )
+        times |= {f"total_{k}": v for k, v in self.totals.items()}
+        times["total_rollout+update_time"] = self.totals["rollout_time"] + self.totals["update_time"]
+        self.logger.scalars("time", times, step)
+        eta = elapsed / (iteration - self.start_iteration) * (args.num_iterations - iteration)
+        RANKS.print(
+            f"iter {iteration}/{args.num_iterations} | step {step} | SPS {sps} | {self.eval_summary} | "
+            f"ETA {datetime.timedelta(seconds=int(eta))}"
+        )
+
+    def stop_with_checkpoint(self, reason: str, code: int):
+        if RANKS.main:
+            path = self.checkpoint("last_ckpt.pt")
+            self.logger.write("close")
+            print(f"{reason}; saved the last completed iteration ({self.learner.iteration}) to {path}", file=sys.stderr)
+            print(f"resume with: {RANKS.launcher} {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
+        elif code == 1:  # this rank's own failure; a signal is reported by the main rank
+            print(f"error: {RANKS.tag}{reason}", file=sys.stderr)
+        sys.exit(code)
+
+    def print_done(self):
+        took = datetime.timedelta(seconds=int(time.time() - self.start_time))
+        saved = f"; checkpoint {self.run_dir / 'final_ckpt.pt'}" if self.args.save_model else ""
+        RANKS.print(f"done: {self.learner.global_step} steps in {took}, {self.eval_summary}{saved}")
 
 
 class Logger(contextlib.AbstractContextManager):
