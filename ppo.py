@@ -243,16 +243,8 @@ class Rollout:
 
     @classmethod
     def empty(cls, num_steps, num_envs, obs_shape, act_shape, device):
-        z = functools.partial(torch.zeros, device=device)
-        return cls(
-            z((num_steps, num_envs) + obs_shape),
-            z((num_steps, num_envs) + act_shape),
-            z(num_steps, num_envs),
-            z(num_steps, num_envs),
-            z(num_steps, num_envs),
-            z(num_steps, num_envs),
-            z(num_steps, num_envs),
-        )
+        shapes = [obs_shape, act_shape] + [()] * (len(fields(cls)) - 2)  # obs, actions, then one number a step
+        return cls(*(torch.zeros((num_steps, num_envs, *shape), device=device) for shape in shapes))
 
 
 class EpisodeStats:
@@ -459,9 +451,9 @@ def make_learner(args: Args, envs, ckpt: Optional[dict], device) -> Learner:
         if "rng" in ckpt:
             set_rng_state(ckpt["rng"])
     RANKS.start_alike(agent)
-    buf = Rollout.empty(
-        args.num_steps, envs.num_envs, envs.single_observation_space.shape, envs.single_action_space.shape, device
-    )
+    shapes = envs.single_observation_space.shape, envs.single_action_space.shape
+    buf = Rollout.empty(args.num_steps, envs.num_envs, *shapes, device)
+
     # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
     next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
     next_done = torch.zeros(envs.num_envs, device=device)
@@ -478,18 +470,11 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
 
     rollout_start = time.time()
     next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, learner.next_obs, learner.next_done, args)
+    gae_args = (args.gamma, args.gae_lambda, args.finite_horizon_gae)
     with torch.no_grad():
         next_value = agent.get_value(next_obs).view(-1)
         advantages, returns = compute_gae(
-            buf.rewards,
-            buf.values,
-            buf.dones,
-            buf.final_values,
-            next_value,
-            next_done,
-            args.gamma,
-            args.gae_lambda,
-            args.finite_horizon_gae,
+            buf.rewards, buf.values, buf.dones, buf.final_values, next_value, next_done, *gae_args
         )
     learner.next_obs, learner.next_done = next_obs, next_done
     rollout_time = time.time() - rollout_start
@@ -513,8 +498,8 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], devi
     first_iteration = learner.iteration + 1
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
     # on resume, drop whatever the interrupted run logged after its checkpoint, so the curves continue from it
-    with Logger(run_dir, learner.global_step + 1 if args.resume else None, RANKS.main) as logger, StopSignals() as stop:
-        record = RunRecord(args, run_dir, logger, learner, envs, eval_envs)
+    purge_step = learner.global_step + 1 if args.resume else None
+    with RunRecord(args, run_dir, learner, envs, eval_envs, purge_step) as record, StopSignals() as stop:
         try:
             for iteration in range(first_iteration, args.num_iterations + 1):
                 if (iteration - 1) % args.eval_freq == 0 and not (iteration == first_iteration and evaluated_already):
@@ -716,23 +701,14 @@ def pick_backend(sim_backend: str, cuda: bool, cuda_available: bool) -> str:
 
 def check_args(args: Args, backend: str):
     """Refuses values no run can use, in one line naming the flag."""
-    counts = (
-        "num_envs",
-        "num_eval_envs",
-        "env_workers",
-        "num_steps",
-        "num_eval_steps",
-        "num_minibatches",
-        "update_epochs",
-        "eval_freq",
-    )
+    counts = "num_envs num_eval_envs env_workers num_steps num_eval_steps num_minibatches update_epochs eval_freq"
     checks = [
         (counts, lambda v: v is None or v >= 1, "at least 1"),  # env_workers may stay None: one per core
-        (("env_worker_timeout", "rank_timeout"), lambda v: v > 0, "a positive number of seconds"),
-        (("mean_l2_coef", "mean_l2_growth"), lambda v: v >= 0, "0 (off) or positive"),  # < 0 would reward drift
+        ("env_worker_timeout rank_timeout", lambda v: v > 0, "a positive number of seconds"),
+        ("mean_l2_coef mean_l2_growth", lambda v: v >= 0, "0 (off) or positive"),  # < 0 would reward drift
     ]
     for names, ok, what in checks:
-        for name in names:
+        for name in names.split():
             if not ok(getattr(args, name)):
                 fail(f"--{name.replace('_', '-')} must be {what}, got {getattr(args, name)}")
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step: lr / 0.1
@@ -817,23 +793,37 @@ def check_assets(env_id: str):
         fail(problems[0])
 
 
+# The robot of the tasks whose __init__ picks it in code rather than as a robot_uids default, by task class
+TASK_ROBOTS = {
+    "PickCubeSO100Env": "so100",
+    "PickCubeWidowXAIEnv": "widowxai",
+    "RotateSingleObjectInHand": "allegro_hand_right_touch",
+    "RotateValveEnv": "dclaw",
+    "TransportBoxEnv": "unitree_g1_simplified_upper_body_with_head_camera",
+    "UnitreeG1PlaceAppleInBowlEnv": "unitree_g1_simplified_upper_body_with_head_camera",
+}
+
+
+def task_robots(task_cls) -> list:
+    """The robot uids a task loads by default: TASK_ROBOTS, or the robot_uids default of the first __init__ (over the
+    class's bases) that has one; a uid, an agent class, or one per robot."""
+    for cls in task_cls.__mro__:
+        param = inspect.signature(cls.__init__).parameters.get("robot_uids") if "__init__" in vars(cls) else None
+        robots = TASK_ROBOTS.get(cls.__name__) or (param.default if param is not None else None)
+        if robots:
+            return list(robots) if isinstance(robots, (list, tuple)) else [robots]
+    return []
+
+
 def missing_assets(env_id: str) -> dict[str, list[str]]:
-    """ManiSkill's asset ids for the task and the robots it loads (its __init__'s robot_uids, or the robot it passes
-    up, as PickCubeWidowXAI-v1's "widowxai"), each with its data sources that are not downloaded."""
+    """ManiSkill's asset ids for the task and the robots it loads, each with its data sources not downloaded."""
     from mani_skill.agents import REGISTERED_AGENTS
     from mani_skill.utils import assets
     from mani_skill.utils.registration import REGISTERED_ENVS
 
-    robots, spec = None, REGISTERED_ENVS[env_id]
-    for init in [vars(c)["__init__"] for c in spec.cls.__mro__ if inspect.isfunction(vars(c).get("__init__"))]:
-        param = inspect.signature(init).parameters.get("robot_uids")
-        robots = param.default if param is not None else [c for c in init.__code__.co_consts if c in REGISTERED_AGENTS]
-        if robots:
-            break
-    robots = robots if isinstance(robots, (list, tuple)) else [robots]  # a uid, an agent class, or one per robot
-    ids = list(spec.asset_download_ids or []) + [
-        i for r in robots if r in REGISTERED_AGENTS for i in REGISTERED_AGENTS[r].asset_download_ids
-    ]
+    spec = REGISTERED_ENVS[env_id]
+    robots = [r for r in task_robots(spec.cls) if r in REGISTERED_AGENTS]  # agent classes bring no assets
+    ids = list(spec.asset_download_ids or []) + [i for r in robots for i in REGISTERED_AGENTS[r].asset_download_ids]
 
     def downloaded(source):  # ManiSkill's own check passes the empty folder that a failed download leaves
         path = Path(assets.DATA_SOURCES[source].output_dir) / assets.DATA_SOURCES[source].target_path
@@ -948,9 +938,8 @@ def open_envs(args: Args, backend: str, run_dir: Optional[Path], device, opened:
         trajectories = args.evaluate and args.save_trajectory
         eval_dir = eval_output_dir(args) if args.evaluate else run_dir / "videos"
         record = dict(output_dir=eval_dir, save_video=args.capture_video, save_trajectory=trajectories)
-        eval_envs = make_envs(
-            args, backend, args.num_eval_envs, device, True, record if record["save_video"] or trajectories else None
-        )
+        record = record if args.capture_video or trajectories else None
+        eval_envs = make_envs(args, backend, args.num_eval_envs, device, True, record)
         opened.callback(eval_envs.close)
     return envs, eval_envs
 
@@ -981,13 +970,9 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         torch_seeds = [
             int(np.random.SeedSequence([args.seed, for_eval, first + w]).generate_state(1)[0]) for w in range(workers)
         ]
-        return EnvWorkerPool(
-            cpu_env_fns(args, num_envs, for_eval, record),
-            torch_seeds,
-            args.env_worker_timeout,
-            name="CPU eval env worker" if for_eval else "CPU env worker",
-            norm_obs=args.norm_obs,
-        )
+        name = "CPU eval env worker" if for_eval else "CPU env worker"
+        env_fns = cpu_env_fns(args, num_envs, for_eval, record)
+        return EnvWorkerPool(env_fns, torch_seeds, args.env_worker_timeout, name, args.norm_obs)
     except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
@@ -1009,11 +994,8 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
     elif RANKS.world > 1:
         env_kwargs["render_backend"] = f"sapien_cuda:{RANKS.local_rank}"  # SAPIEN's "cuda" is the first GPU
     if record is not None:
-        trigger = (
-            None
-            if for_eval
-            else functools.partial(video_trigger, num_steps=args.num_steps, every=args.save_train_video_freq)
-        )
+        every = args.save_train_video_freq
+        trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps, every=every)
         record = dict(
             record,
             save_video_trigger=trigger,
@@ -1028,16 +1010,9 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
 def cpu_env_fns(args: Args, num_envs: int, for_eval: bool, record: Optional[dict] = None) -> list:
     """A maker for each CPU env (one ManiSkill instance each); env i records into record's output_dir/env{i}."""
     env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
-    return [
-        functools.partial(
-            make_cpu_env,
-            env_kwargs,
-            ignore_terminations,
-            env_id=args.env_id,
-            record=record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}"),
-        )
-        for i in range(num_envs)
-    ]
+    records = [record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}") for i in range(num_envs)]
+    make = functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id)
+    return [functools.partial(make, record=env_record) for env_record in records]
 
 
 def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Optional[dict] = None):
@@ -1083,10 +1058,11 @@ class LocalEnvs:
     and `_final_info` at an episode's end): GPU envs, one CPU env, or a CPU env worker's share (CPUEnvs)."""
 
     def __init__(self, envs, device):
-        self.envs, self.device = envs, device
-        self.num_envs = envs.num_envs
-        self.single_observation_space = envs.single_observation_space
-        self.single_action_space = envs.single_action_space
+        self.envs, self.device, self.num_envs = envs, device, envs.num_envs
+        self.single_observation_space, self.single_action_space = (
+            envs.single_observation_space,
+            envs.single_action_space,
+        )
 
     def reset(self, seed: int) -> torch.Tensor:
         return self.envs.reset(seed=seed)[0].to(self.device)  # env i: seed + i
@@ -1122,18 +1098,9 @@ class CPUEnvs(gym.vector.SyncVectorEnv):
             final_obs[ended] = np.stack(info["final_obs"][ended])
             metrics = info["final_info"]["episode"]
             episode = {k: torch.from_numpy(v) for k, v in metrics.items() if not k.startswith("_")}
-            ends = dict(
-                final_observation=torch.from_numpy(final_obs),
-                final_info=dict(episode=episode),
-                _final_info=torch.from_numpy(ended),
-            )
-        return (
-            torch.from_numpy(obs),
-            torch.from_numpy(reward.astype(np.float32)),
-            torch.from_numpy(terminated),
-            torch.from_numpy(truncated),
-            ends,
-        )
+            ends = dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode))
+            ends["_final_info"] = torch.from_numpy(ended)
+        return (*map(torch.from_numpy, (obs, reward.astype(np.float32), terminated, truncated)), ends)
 
 
 # --------------------------------------------------------------------------------------------- The CPU env worker pool
@@ -1176,9 +1143,9 @@ class EnvWorkerPool:
         the trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
         policy, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
         obs, done = next_obs.cpu().numpy(), next_done.cpu().numpy()
-        self._send(
-            [RunRollout(policy, obs[g], done[g], args, seed) for g, seed in zip(self.groups, seeds, strict=True)]
-        )
+        messages = [RunRollout(policy, obs[g], done[g], args, seed) for g, seed in zip(self.groups, seeds, strict=True)]
+        self._send(messages)
+
         next_obs, next_done, stats, step_times = next_obs.clone(), next_done.clone(), EpisodeStats(), []
         for group, share in zip(self.groups, self._answers(), strict=True):
             for name, value in share.buf.items():
@@ -1219,10 +1186,10 @@ class EnvWorkerPool:
                 reply = pipe.recv() if pipe.poll(timeout) else None  # None: it hung or died, as _failure finds
             except (EOFError, OSError):
                 reply = None
-            if reply is None or reply.error is not None:
+            if reply is None or isinstance(reply, WorkerFailed):
                 raise self._failure(worker, reply and reply.error, timeout)
             self.pending.discard(worker)
-            answers.append(reply.result)
+            answers.append(reply)
         return answers
 
     def _failure(self, worker: int, error: Optional[str], timeout: Optional[float] = None) -> EnvWorkerError:
@@ -1254,7 +1221,8 @@ class EnvWorkerPool:
 
 
 # What the trainer and a worker send each other: numpy arrays, not tensors, which would cross as lasting shared memory.
-# Each command carries what it needs and answers with the worker's envs and its copy of the policy.
+# Each command carries what it needs; the worker answers it with its envs and its copy of the policy: the command's
+# result (a Spaces first, once its envs are built), or a WorkerFailed.
 @dataclass
 class Reset:
     seed: int  # env j of the worker: seed + j
@@ -1318,11 +1286,10 @@ class Spaces:
 
 
 @dataclass
-class Reply:
-    """A worker's answer: a command's result, or the error that ends the worker."""
+class WorkerFailed:
+    """A worker's last answer: the error that ended it."""
 
-    result: object = None
-    error: Optional[str] = None
+    error: str
 
 
 @torch.inference_mode()  # ManiSkill steps with many small tensor ops: no autograd bookkeeping for them
@@ -1338,12 +1305,13 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     try:
         envs = LocalEnvs(CPUEnvs(env_fns), torch.device("cpu"))
         agent = Agent(envs, norm_obs)  # the copy of the policy, made once: making it draws from the RNG
-        pipe.send(Reply(Spaces(envs.single_observation_space, envs.single_action_space)))
+        pipe.send(Spaces(envs.single_observation_space, envs.single_action_space))
         while not isinstance(message := pipe.recv(), Close):
-            pipe.send(Reply(message.answer(envs, agent)))
+            pipe.send(message.answer(envs, agent))
     except Exception as e:  # EOFError included: the trainer is gone
         with contextlib.suppress(OSError):
-            pipe.send(Reply(error=f"{type(e).__name__}: {e}"))
+            pipe.send(WorkerFailed(f"{type(e).__name__}: {e}"))
+
     finally:
         if envs is not None:
             envs.close()
@@ -1412,14 +1380,14 @@ def write_atomically(path: Path, data: bytes):
         raise WriteError(f"cannot write {path} ({e.strerror or e})") from None
 
 
-def save_checkpoint(path: Path, agent, optimizer, args: Args, global_step: int, iteration: int, envs, evaluated: bool):
-    """`iteration` counts the completed iterations; `evaluated`: this state's evaluation is logged already."""
+def save_checkpoint(path: Path, learner: "Learner", args: Args, envs, evaluated: bool):
+    """The learner's state after its completed iterations; `evaluated`: this state's evaluation is logged already."""
     state = dict(
-        agent=agent.state_dict(),
-        optimizer=optimizer.state_dict(),
+        agent=learner.agent.state_dict(),
+        optimizer=learner.optimizer.state_dict(),
         args=asdict(args),
-        global_step=global_step,
-        iteration=iteration,
+        global_step=learner.global_step,
+        iteration=learner.iteration,
         evaluated=evaluated,
         obs_shape=list(envs.single_observation_space.shape),
         act_shape=list(envs.single_action_space.shape),
@@ -1514,13 +1482,9 @@ def start_wandb(args: Args, run_dir: Path):
         import wandb
     except ImportError:
         fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
+    project, entity = args.wandb_project_name, args.wandb_entity
     wandb.init(
-        project=args.wandb_project_name,
-        entity=args.wandb_entity,
-        sync_tensorboard=True,
-        config=vars(args),
-        name=run_dir.name,
-        save_code=True,
+        project=project, entity=entity, config=vars(args), name=run_dir.name, sync_tensorboard=True, save_code=True
     )
 
 
@@ -1537,31 +1501,28 @@ def announce_run(args: Args, run_dir: Path, envs, ckpt: Optional[dict], learner,
         )
 
 
-class RunRecord:
-    """What a run leaves on its main rank: TensorBoard scalars, progress lines, checkpoints, and on an early stop the
-    last checkpoint with the command that resumes it."""
+class RunRecord(contextlib.AbstractContextManager):
+    """What a run leaves on its main rank: TensorBoard scalars (wandb syncs them with --track), progress lines,
+    checkpoints, and on an early stop the last checkpoint with the command that resumes it. A failed write, which
+    TensorBoard's thread raises at the next call, becomes a WriteError naming the event file."""
 
-    def __init__(self, args: Args, run_dir: Path, logger: "Logger", learner, envs, eval_envs):
-        self.args, self.run_dir, self.logger = args, run_dir, logger
-        self.learner, self.envs, self.eval_envs = learner, envs, eval_envs
+    def __init__(self, args: Args, run_dir: Path, learner: Learner, envs, eval_envs, purge_step: Optional[int]):
+        from torch.utils.tensorboard import SummaryWriter
+
+        self.args, self.run_dir, self.learner, self.envs, self.eval_envs = args, run_dir, learner, envs, eval_envs
         self.eval_summary, self.totals = "eval success_once nan", Counter()  # totals: upstream's time/total_* tags
         self.start_time, self.start_step, self.start_iteration = time.time(), learner.global_step, learner.iteration
+        self.writer = None
+        threading.excepthook = report_writer_thread_errors
+        if RANKS.main:
+            with self.errors():
+                self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
         table = "\n".join(f"|{k}|{v}|" for k, v in vars(args).items())
-        logger.write("add_text", "hyperparameters", "|param|value|\n|-|-|\n" + table)
+        self.write("add_text", "hyperparameters", "|param|value|\n|-|-|\n" + table)
 
     def checkpoint(self, name: str, evaluated: bool = False) -> Path:
-        learner, path = self.learner, self.run_dir / name
-        save_checkpoint(
-            path,
-            learner.agent,
-            learner.optimizer,
-            self.args,
-            learner.global_step,
-            learner.iteration,
-            self.envs,
-            evaluated,
-        )
-        return path
+        save_checkpoint(self.run_dir / name, self.learner, self.args, self.envs, evaluated)
+        return self.run_dir / name
 
     def evaluate_and_checkpoint(self, name: str):
         if not RANKS.main:  # the main rank alone has eval envs
@@ -1570,8 +1531,8 @@ class RunRecord:
         metrics = self.eval_envs.evaluate(self.learner.agent, self.args.num_eval_steps, seed=self.args.seed + step)
         eval_time = time.time() - start
         self.totals["eval_time"] += eval_time
-        self.logger.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, step)
-        self.logger.scalars("time", dict(eval_time=eval_time), step)
+        self.scalars("eval", {k: v for k, v in metrics.items() if k != "num_episodes"}, step)
+        self.scalars("time", dict(eval_time=eval_time), step)
         key = "success_once" if "success_once" in metrics or "return" not in metrics else "return"  # no success test
         self.eval_summary = f"eval {key} {metrics.get(key, float('nan')):.2f}"
         if self.args.save_model:
@@ -1583,19 +1544,14 @@ class RunRecord:
         sps = int((step - self.start_step) / elapsed)
         self.totals.update(rollout_time=result.rollout_time, update_time=result.update_time)
         lr = self.learner.optimizer.param_groups[0]["lr"]
-        self.logger.scalars("train", episode_stats.means(), step)
-        self.logger.scalars("losses", result.losses, step)
-        self.logger.scalars("charts", dict(learning_rate=lr, SPS=sps, mean_l2_coef=result.mean_l2_coef), step)
-        times = dict(
-            rollout_time=result.rollout_time,
-            env_step_time=result.env_step_time,
-            update_time=result.update_time,
-            step=step,
-            rollout_fps=args.batch_size / result.rollout_time,
-        )
+        self.scalars("train", episode_stats.means(), step)
+        self.scalars("losses", result.losses, step)
+        self.scalars("charts", dict(learning_rate=lr, SPS=sps, mean_l2_coef=result.mean_l2_coef), step)
+        times = dict(rollout_time=result.rollout_time, env_step_time=result.env_step_time, step=step)
+        times |= dict(update_time=result.update_time, rollout_fps=args.batch_size / result.rollout_time)
         times |= {f"total_{k}": v for k, v in self.totals.items()}
         times["total_rollout+update_time"] = self.totals["rollout_time"] + self.totals["update_time"]
-        self.logger.scalars("time", times, step)
+        self.scalars("time", times, step)
         eta = elapsed / (iteration - self.start_iteration) * (args.num_iterations - iteration)
         RANKS.print(
             f"iter {iteration}/{args.num_iterations} | step {step} | SPS {sps} | {self.eval_summary} | "
@@ -1605,7 +1561,7 @@ class RunRecord:
     def stop_with_checkpoint(self, reason: str, code: int):
         if RANKS.main:
             path = self.checkpoint("last_ckpt.pt")
-            self.logger.write("close")
+            self.write("close")
             print(f"{reason}; saved the last completed iteration ({self.learner.iteration}) to {path}", file=sys.stderr)
             print(f"resume with: {RANKS.launcher} {Path(sys.argv[0]).name} --resume {path}", file=sys.stderr)
         elif code == 1:  # this rank's own failure; a signal is reported by the main rank
@@ -1616,20 +1572,6 @@ class RunRecord:
         took = datetime.timedelta(seconds=int(time.time() - self.start_time))
         saved = f"; checkpoint {self.run_dir / 'final_ckpt.pt'}" if self.args.save_model else ""
         RANKS.print(f"done: {self.learner.global_step} steps in {took}, {self.eval_summary}{saved}")
-
-
-class Logger(contextlib.AbstractContextManager):
-    """TensorBoard scalars in the run directory (wandb syncs them with --track). A failed write, which TensorBoard's
-    thread raises at the next call, becomes a WriteError naming the event file."""
-
-    def __init__(self, run_dir: Path, purge_step: Optional[int], active: bool = True):
-        from torch.utils.tensorboard import SummaryWriter
-
-        self.run_dir, self.writer = run_dir, None
-        threading.excepthook = quiet_write_errors
-        if active:  # under torchrun, on the main rank only
-            with self.errors():
-                self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
 
     @contextlib.contextmanager
     def errors(self):
@@ -1654,9 +1596,14 @@ class Logger(contextlib.AbstractContextManager):
             self.write("close")
 
 
-def quiet_write_errors(hook_args):
-    """threading.excepthook: the main thread reports a thread's failed write in one line (Logger), with no traceback."""
-    if not issubclass(hook_args.exc_type, OSError):
+def report_writer_thread_errors(hook_args):
+    """threading.excepthook: a thread's failed write gets one line, not a traceback; the main thread then stops with a
+    WriteError at its next log. Any other error of a thread: Python's own report."""
+    if issubclass(hook_args.exc_type, OSError):
+        name = hook_args.thread.name if hook_args.thread else "?"
+        error = f"{hook_args.exc_type.__name__}: {hook_args.exc_value}"
+        print(f"warning: thread {name} stopped on a failed write ({error})", file=sys.stderr, flush=True)
+    else:
         threading.__excepthook__(hook_args)
 
 
