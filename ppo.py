@@ -29,6 +29,7 @@ import time
 import zipfile
 from collections import Counter
 from dataclasses import asdict, dataclass, fields, replace
+from multiprocessing import forkserver, resource_tracker
 from pathlib import Path
 from typing import Literal, Optional
 
@@ -93,8 +94,7 @@ class Args:
     num_steps: Optional[int] = None
     """steps per env per rollout (default: 50 on GPU, 100 on CPU)"""
     num_eval_steps: Optional[int] = None
-    """steps per env per evaluation: below the task's max episode steps no episode finishes (default: those steps, so
-    each eval env plays one whole episode; at most 1,000, or 50 for a task without them)"""
+    """steps per env per evaluation (default: the task's max episode steps, at most 1,000: one whole episode each)"""
     reconfiguration_freq: Optional[int] = None
     """how often (in resets) the training envs rebuild their scenes; None: the task's default"""
     eval_reconfiguration_freq: Optional[int] = 1
@@ -120,8 +120,7 @@ class Args:
     ent_coef: float = 0.0
     """coefficient of the entropy bonus"""
     mean_l2_coef: Optional[float] = None
-    """coefficient of a penalty on the policy's squared mean, pulling actions toward "hold still" under a delta
-    controller, so that joints the reward cannot see stop drifting (default: 0 on GPU, 0.01 on CPU)"""
+    """pull of the policy's mean toward 0 ("hold still" under a delta controller) (default: 0 on GPU, 0.01 on CPU)"""
     mean_l2_growth: float = 0.0
     """--mean-l2-coef's growth per million env steps: a pull that stills the arm at the goal would slow the approach"""
     vf_coef: float = 0.5
@@ -491,9 +490,16 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
 
 def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], device, backend: str):
     learner = make_learner(args, envs, ckpt, device)
-    if args.track and RANKS.main:
-        start_wandb(args, run_dir)
-    announce_run(args, run_dir, envs, ckpt, learner, device, backend)
+    RANKS.print(
+        f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
+        f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
+        f"{learner.iteration + 1}..{args.num_iterations} of {args.batch_size} steps"
+    )
+    if args.resume and ckpt.get("ranks", 1) != RANKS.world:
+        RANKS.print(
+            f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
+            f"{envs.num_envs} of its {args.num_envs} envs each"
+        )
     update_threads = RANKS.cores() if backend == "cpu" else torch.get_num_threads()
     first_iteration = learner.iteration + 1
     evaluated_already = bool(args.resume and ckpt.get("evaluated"))  # resuming a checkpoint written at an evaluation
@@ -564,6 +570,8 @@ def main(argv: Optional[list[str]] = None):
 
 def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     """--evaluate: the checkpoint's policy on the eval envs; metrics to stdout and JSON, trajectories to test_videos/"""
+    from mani_skill.trajectory.merge_trajectory import merge_trajectories
+
     agent = Agent(eval_envs, args.norm_obs).to(device)
     load_agent(agent, ckpt, args.checkpoint, eval_envs)
     metrics = eval_envs.evaluate(agent, args.num_eval_steps, seed=args.seed)
@@ -571,7 +579,15 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
     if args.save_trajectory:
         eval_envs.close()  # RecordEpisode writes the trajectories as it closes
         test_videos = eval_output_dir(args)
-        merge_env_trajectories(test_videos)
+        # on CPU each eval env recorded into test_videos/env{i}; where they ran in this process, into test_videos/
+        parts = sorted(test_videos.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
+        if parts:
+            merge_trajectories(str(test_videos / "trajectory.h5"), parts)
+        for part in parts:
+            part.unlink()
+            part.with_suffix(".json").unlink()
+            if not any(part.parent.iterdir()):
+                part.parent.rmdir()
         print(f"wrote the evaluation trajectories to {test_videos / 'trajectory.h5'}")
     out = Path(args.checkpoint).with_suffix(".eval.json")
     report = json.dumps(dict(checkpoint=args.checkpoint, env_id=args.env_id, **metrics), indent=2)
@@ -647,9 +663,29 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
     dataclass default. Then the sizes are derived and bad values refused, before any env exists."""
     defaults = {f.name: f.default for f in fields(Args) if f.name not in COMPUTED_ARGS}
     flags = {k: getattr(cli, k) for k, default in defaults.items() if k in given or getattr(cli, k) != default}
-    saved = saved_args(cli, ckpt, defaults) if cli.resume else {}
+    saved = {}
+    if cli.resume:  # every field of the checkpoint's args (one it predates: the default that run trained with)
+        if cli.checkpoint or cli.evaluate:
+            fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
+        if "args" not in ckpt or "iteration" not in ckpt:
+            fail(
+                f"checkpoint {cli.resume} holds no training state to resume (a bare state_dict?); start a new run from "
+                f"it with --checkpoint {cli.resume}"
+            )
+        saved = defaults | {"mean_l2_coef": 0.0} | ckpt["args"]  # runs checkpointed before the pull trained without it
+        saved = {k: v for k, v in saved.items() if k in defaults}
     first = defaults | saved | flags  # what picks the backend and the task
-    backend = pick_backend(first["sim_backend"], first["cuda"], cuda_available)
+    if first["sim_backend"] == "gpu" and not cuda_available:
+        fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
+    gpus = torch.cuda.device_count() if cuda_available and first["cuda"] else 0
+    if RANKS.world > 1 and 0 < gpus < RANKS.local_world:  # local rank r trains on GPU r
+        fail(
+            f"this node has {gpus} GPU(s) for the {RANKS.local_world} ranks torchrun started on it; pass "
+            f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU",
+            every_rank=True,
+        )
+    auto = "gpu" if cuda_available and first["cuda"] else "cpu"  # GPU simulation where CUDA is and --cuda allows it
+    backend = auto if first["sim_backend"] == "auto" else first["sim_backend"]
     cpu_envs = cpu_default_num_envs(first["num_eval_envs"]) * RANKS.nodes  # --num-envs counts every rank's envs
     preset = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     task = TASK_SETTINGS.get(first["env_id"], {}).get(backend, {})
@@ -672,33 +708,6 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
     return args, backend
 
 
-def saved_args(cli: Args, ckpt: dict, defaults: dict) -> dict:
-    """--resume's layer: every field of the checkpoint's args (one it predates: the default that run trained with)."""
-    if cli.checkpoint or cli.evaluate:
-        fail("--resume continues a training run; it does not combine with --checkpoint or --evaluate")
-    if "args" not in ckpt or "iteration" not in ckpt:
-        fail(
-            f"checkpoint {cli.resume} holds no training state to resume (a bare state_dict?); start a new run from it "
-            f"with --checkpoint {cli.resume}"
-        )
-    saved = defaults | {"mean_l2_coef": 0.0} | ckpt["args"]  # runs checkpointed before the penalty trained without it
-    return {k: v for k, v in saved.items() if k in defaults}
-
-
-def pick_backend(sim_backend: str, cuda: bool, cuda_available: bool) -> str:
-    """auto: GPU simulation where CUDA is available and --cuda allows it, else CPU."""
-    if sim_backend == "gpu" and not cuda_available:
-        fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
-    gpus = torch.cuda.device_count() if cuda_available and cuda else 0
-    if RANKS.world > 1 and 0 < gpus < RANKS.local_world:  # local rank r trains on GPU r
-        fail(
-            f"this node has {gpus} GPU(s) for the {RANKS.local_world} ranks torchrun started on it; pass "
-            f"--nproc-per-node at most {gpus}, or --no-cuda to train on CPU",
-            every_rank=True,
-        )
-    return sim_backend if sim_backend != "auto" else ("gpu" if cuda_available and cuda else "cpu")
-
-
 def check_args(args: Args, backend: str):
     """Refuses values no run can use, in one line naming the flag."""
     counts = "num_envs num_eval_envs env_workers num_steps num_eval_steps num_minibatches update_epochs eval_freq"
@@ -717,8 +726,17 @@ def check_args(args: Args, backend: str):
         fail("--evaluate needs a policy to evaluate: add --checkpoint runs/<run>/final_ckpt.pt")
     if args.evaluate and RANKS.world > 1:
         fail("--evaluate runs in one process: run it without torchrun")
-    if backend == "gpu":
-        check_gpu_reconfiguration(args)
+    # ManiSkillVectorEnv refuses partial resets over GPU envs that rebuild their scenes (one scene holds them all)
+    sets = [("eval-", args.eval_partial_reset, args.eval_reconfiguration_freq, args.num_eval_envs)]
+    if not args.evaluate:
+        sets.insert(0, ("", args.partial_reset, args.reconfiguration_freq, args.num_envs))
+    for prefix, partial_reset, freq, num_envs in sets if backend == "gpu" else []:
+        if partial_reset and freq and num_envs > 1:
+            fail(
+                f"--{prefix}reconfiguration-freq {freq} with --{prefix}partial-reset over {num_envs} envs is not "
+                f"supported by ManiSkill's GPU simulation; pass --{prefix}reconfiguration-freq 0, "
+                f"--no-{prefix}partial-reset or --sim-backend cpu"
+            )
 
 
 def derive_sizes(args: Args, ckpt: Optional[dict]):
@@ -747,21 +765,6 @@ def derive_sizes(args: Args, ckpt: Optional[dict]):
             fail(
                 f"{args.resume} has already trained {ckpt['global_step']} of --total-timesteps {args.total_timesteps} "
                 f"steps, with no room for a batch of {args.batch_size}; pass a larger --total-timesteps to go on"
-            )
-
-
-def check_gpu_reconfiguration(args: Args):
-    """ManiSkillVectorEnv refuses partial resets over several GPU envs that rebuild their scenes (one scene holds them
-    all, so one env cannot be reconfigured alone); say so before any env is built. CPU envs are one scene each."""
-    sets = [("eval-", args.eval_partial_reset, args.eval_reconfiguration_freq, args.num_eval_envs)]
-    if not args.evaluate:
-        sets.insert(0, ("", args.partial_reset, args.reconfiguration_freq, args.num_envs))
-    for prefix, partial_reset, freq, num_envs in sets:
-        if partial_reset and freq and num_envs > 1:
-            fail(
-                f"--{prefix}reconfiguration-freq {freq} with --{prefix}partial-reset over {num_envs} envs is not "
-                f"supported by ManiSkill's GPU simulation; pass --{prefix}reconfiguration-freq 0, "
-                f"--no-{prefix}partial-reset or --sim-backend cpu"
             )
 
 
@@ -850,17 +853,6 @@ def check_vulkan():
         )
 
 
-def check_writable(run_dir: Path):
-    """Proves the run directory's parent writable; the directory itself comes with the first file, after the checks."""
-    try:
-        run_dir.parent.mkdir(parents=True, exist_ok=True)
-        probe = run_dir.parent / f".write_test_{os.getpid()}"
-        probe.write_text("")
-        probe.unlink()
-    except OSError as e:
-        fail(f"cannot write the run directory {run_dir} ({e.strerror}); run from a writable directory")
-
-
 def run_directory(args: Args) -> Path:
     """The resumed run's directory, or a new one (runs/{exp_name} or a generated name) that holds no earlier run."""
     if args.resume:
@@ -899,18 +891,22 @@ def check_task(args: Args):
 
 
 def check_outputs(args: Args) -> Optional[Path]:
-    """The run directory (None for --evaluate, which writes test_videos/ beside its checkpoint), proved writable."""
-    if args.evaluate:
-        trajectory = eval_output_dir(args) / "trajectory.h5"
-        if args.save_trajectory and trajectory.exists():
-            fail(
-                f"{trajectory} holds the trajectories of an earlier evaluation; move it away, or pass "
-                "--no-save-trajectory"
-            )
-        check_writable(trajectory.parent)
-        return None
-    run_dir = run_directory(args)
-    check_writable(run_dir)
+    """The run directory (None for --evaluate, which writes test_videos/ beside its checkpoint), its parent proved
+    writable: the directory itself comes with the first file, after the checks."""
+    run_dir = None if args.evaluate else run_directory(args)
+    out = run_dir or eval_output_dir(args)
+    if args.evaluate and args.save_trajectory and (out / "trajectory.h5").exists():
+        fail(
+            f"{out / 'trajectory.h5'} holds the trajectories of an earlier evaluation; move it away, or pass "
+            "--no-save-trajectory"
+        )
+    try:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        probe = out.parent / f".write_test_{os.getpid()}"
+        probe.write_text("")
+        probe.unlink()
+    except OSError as e:
+        fail(f"cannot write the run directory {out} ({e.strerror}); run from a writable directory")
     return run_dir
 
 
@@ -927,18 +923,26 @@ def seed_everything(args: Args, backend: str):
 
 # -------------------------------------------------------------------------------------------------------- Environments
 def open_envs(args: Args, backend: str, run_dir: Optional[Path], device, opened: contextlib.ExitStack) -> tuple:
-    """The training envs (none for --evaluate) and, on the main rank, the eval envs; `opened` closes them."""
+    """The training envs (none for --evaluate) and, on the main rank, the eval envs, each with RecordEpisode's
+    arguments if it records; `opened` closes them."""
     envs = eval_envs = None
     if not args.evaluate:  # training envs first, in upstream's order (one GPU PhysX system each)
-        videos = run_dir / "train_videos" / (f"rank{RANKS.rank}" if RANKS.world > 1 else "")
-        record = dict(output_dir=videos, save_video=True, save_trajectory=False) if args.save_train_video_freq else None
+        record, every = None, args.save_train_video_freq
+        if every:
+            videos = run_dir / "train_videos" / (f"rank{RANKS.rank}" if RANKS.world > 1 else "")
+            trigger = functools.partial(video_trigger, num_steps=args.num_steps, every=every)
+            record = dict(output_dir=videos, save_trajectory=False, save_video_trigger=trigger)
+            record.update(max_steps_per_video=args.num_steps)
         envs = make_envs(args, backend, args.num_envs // RANKS.world, device, for_eval=False, record=record)
         opened.callback(envs.close)
     if RANKS.main:  # the other ranks of a torchrun job train only
-        trajectories = args.evaluate and args.save_trajectory
-        eval_dir = eval_output_dir(args) if args.evaluate else run_dir / "videos"
-        record = dict(output_dir=eval_dir, save_video=args.capture_video, save_trajectory=trajectories)
-        record = record if args.capture_video or trajectories else None
+        trajectories, record = args.evaluate and args.save_trajectory, None
+        if args.capture_video or trajectories:
+            out = eval_output_dir(args) if args.evaluate else run_dir / "videos"
+            record = dict(output_dir=out, save_video=args.capture_video, save_trajectory=trajectories)
+            record.update(max_steps_per_video=args.num_eval_steps)
+        if trajectories:
+            record.update(source_type="rl", source_desc=f"ppo.py, deterministic policy of {args.checkpoint}")
         eval_envs = make_envs(args, backend, args.num_eval_envs, device, True, record)
         opened.callback(eval_envs.close)
     return envs, eval_envs
@@ -950,7 +954,7 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
 
     try:
         if backend == "gpu" or num_envs == 1:
-            env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
+            env_kwargs, ignore_terminations = env_settings(args, for_eval, record)
             gpu = "physx_cuda" + (f":{RANKS.local_rank}" if RANKS.world > 1 else "")  # under torchrun, this rank's
             env = make_maniskill_env(
                 args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs, record
@@ -979,12 +983,12 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         raise
 
 
-def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[dict, bool, Optional[dict]]:
-    """gym.make's keyword arguments, whether terminations are ignored (no partial resets), RecordEpisode's arguments."""
+def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[dict, bool]:
+    """gym.make's keyword arguments, and whether terminations are ignored (no partial resets)."""
     ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
     env_kwargs = dict(
         obs_mode="state",
-        render_mode="rgb_array" if record and record["save_video"] else None,
+        render_mode="rgb_array" if record and record.get("save_video", True) else None,
         reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq,
     )
     if args.control_mode is not None:
@@ -993,23 +997,12 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
         env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
     elif RANKS.world > 1:
         env_kwargs["render_backend"] = f"sapien_cuda:{RANKS.local_rank}"  # SAPIEN's "cuda" is the first GPU
-    if record is not None:
-        every = args.save_train_video_freq
-        trigger = None if for_eval else functools.partial(video_trigger, num_steps=args.num_steps, every=every)
-        record = dict(
-            record,
-            save_video_trigger=trigger,
-            trajectory_name="trajectory",
-            max_steps_per_video=args.num_eval_steps if for_eval else args.num_steps,
-        )
-        if record["save_trajectory"]:
-            record.update(source_type="rl", source_desc=f"ppo.py, deterministic policy of {args.checkpoint}")
-    return env_kwargs, ignore_terminations, record
+    return env_kwargs, ignore_terminations
 
 
 def cpu_env_fns(args: Args, num_envs: int, for_eval: bool, record: Optional[dict] = None) -> list:
     """A maker for each CPU env (one ManiSkill instance each); env i records into record's output_dir/env{i}."""
-    env_kwargs, ignore_terminations, record = env_settings(args, for_eval, record)
+    env_kwargs, ignore_terminations = env_settings(args, for_eval, record)
     records = [record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}") for i in range(num_envs)]
     make = functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id)
     return [functools.partial(make, record=env_record) for env_record in records]
@@ -1024,7 +1017,8 @@ def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Option
     if isinstance(env.action_space, gym.spaces.Dict):  # two-robot tasks; RecordEpisode samples actions as one array
         env = FlattenActionSpaceWrapper(env)
     if record is not None:
-        env = RecordEpisode(env, video_fps=30, avoid_overwriting_video=True, **record)  # a resumed run's go on
+        # a resumed run's videos go on beside the interrupted run's
+        env = RecordEpisode(env, video_fps=30, avoid_overwriting_video=True, trajectory_name="trajectory", **record)
     return env
 
 
@@ -1113,7 +1107,16 @@ class EnvWorkerPool:
     policy sent each time (nothing crosses the pipes per step); a worker that dies, hangs or raises: EnvWorkerError."""
 
     def __init__(self, env_fns: list, torch_seeds: list[int], timeout: float, name: str, norm_obs: bool):
-        start_fork_server()
+        # Each worker forks from multiprocessing's fork server, which imports ManiSkill once; it and the resource
+        # tracker start with SIGINT and SIGTERM ignored: the trainer stops them and the workers.
+        mp.set_forkserver_preload(["__main__", "mani_skill.envs"])
+        previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in STOP_SIGNALS}
+        try:
+            resource_tracker.ensure_running()
+            forkserver.ensure_running()
+        finally:
+            for signum, handler in previous.items():
+                signal.signal(signum, handler)
         context = mp.get_context("forkserver")
         per_worker = len(env_fns) // len(torch_seeds)
         self.groups = [slice(w * per_worker, (w + 1) * per_worker) for w in range(len(torch_seeds))]
@@ -1240,7 +1243,7 @@ class RunRollout:
     seed: int  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
 
     def answer(self, envs: LocalEnvs, agent) -> "RolloutShare":
-        load_policy(agent, self.policy)
+        agent.load_state_dict({k: torch.from_numpy(v) for k, v in self.policy.items()})
         torch.manual_seed(self.seed)
         obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
         buf = Rollout.empty(self.args.num_steps, envs.num_envs, obs_shape, act_shape, envs.device)
@@ -1258,7 +1261,7 @@ class Evaluate:
     seed: int
 
     def answer(self, envs: LocalEnvs, agent) -> dict[str, float]:
-        load_policy(agent, self.policy)
+        agent.load_state_dict({k: torch.from_numpy(v) for k, v in self.policy.items()})
         return envs.evaluate(agent, self.num_eval_steps, self.seed)
 
 
@@ -1320,25 +1323,6 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
 def policy_state(agent) -> dict[str, np.ndarray]:
     """The agent's weights as numpy arrays, to send to the CPU env workers."""
     return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
-
-
-def load_policy(agent, policy: dict[str, np.ndarray]):
-    agent.load_state_dict({k: torch.from_numpy(v) for k, v in policy.items()})
-
-
-def start_fork_server():
-    """Starts multiprocessing's fork server with ManiSkill imported (each env worker is forked from it, not importing it
-    again), and it and the resource tracker with SIGINT and SIGTERM ignored: the trainer stops them and the workers."""
-    from multiprocessing import forkserver, resource_tracker
-
-    mp.set_forkserver_preload(["__main__", "mani_skill.envs"])
-    previous = {signum: signal.signal(signum, signal.SIG_IGN) for signum in STOP_SIGNALS}
-    try:
-        resource_tracker.ensure_running()
-        forkserver.ensure_running()
-    finally:
-        for signum, handler in previous.items():
-            signal.signal(signum, handler)
 
 
 # ---------------------------------------------------------------------------- Checkpoints, evaluation outputs and logs
@@ -1409,9 +1393,12 @@ def load_checkpoint(path: str) -> dict:
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
-        refused = isinstance(e, pickle.UnpicklingError)  # by weights_only, in words that advise loading it unsafely
-        objects = pickled_objects(path) if refused else []
-        if objects:
+        refused, objects = isinstance(e, pickle.UnpicklingError), []  # by weights_only, in words that advise unpickling
+        with contextlib.suppress(Exception), zipfile.ZipFile(path) as archive:  # the objects, other than torch's own
+            pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+            names = [arg.replace(" ", ".") for op, arg, _ in pickletools.genops(pickled) if op.name == "GLOBAL"]
+            objects = [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch" and n != "collections.OrderedDict"]
+        if refused and objects:
             fail(
                 f"checkpoint {path} holds pickled Python objects ({', '.join(objects[:3])}), not only tensors; "
                 "ppo.py loads weights only, as unpickling such a file can run any code: use a ppo.py checkpoint"
@@ -1424,15 +1411,6 @@ def load_checkpoint(path: str) -> dict:
     if not isinstance(ckpt, dict):
         fail(f"checkpoint {path} holds a {type(ckpt).__name__}, not a ppo.py checkpoint")
     return ckpt if "agent" in ckpt else dict(agent=ckpt)
-
-
-def pickled_objects(path: str) -> list[str]:
-    """The Python objects (module.name), other than torch's own, that the pickle of a torch.save file imports."""
-    with contextlib.suppress(Exception), zipfile.ZipFile(path) as archive:  # none if not torch's format or cut short
-        pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
-        names = [arg.replace(" ", ".") for op, arg, _ in pickletools.genops(pickled) if op.name == "GLOBAL"]
-        return [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch" and n != "collections.OrderedDict"]
-    return []
 
 
 def load_agent(agent, ckpt: dict, path: str, envs):
@@ -1463,44 +1441,6 @@ def eval_output_dir(args: Args) -> Path:
     return Path(args.checkpoint).parent / "test_videos"
 
 
-def merge_env_trajectories(out: Path):
-    """On CPU each eval env records its trajectory into out/env{i}: ManiSkill's tool merges them into out/."""
-    from mani_skill.trajectory.merge_trajectory import merge_trajectories
-
-    parts = sorted(out.glob("env*/trajectory.h5"), key=lambda p: int(p.parent.name[3:]))
-    if parts:  # none where the envs ran in this process: they record into out/ itself
-        merge_trajectories(str(out / "trajectory.h5"), parts)
-    for part in parts:
-        part.unlink()
-        part.with_suffix(".json").unlink()
-        if not any(part.parent.iterdir()):
-            part.parent.rmdir()
-
-
-def start_wandb(args: Args, run_dir: Path):
-    try:
-        import wandb
-    except ImportError:
-        fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
-    project, entity = args.wandb_project_name, args.wandb_entity
-    wandb.init(
-        project=project, entity=entity, config=vars(args), name=run_dir.name, sync_tensorboard=True, save_code=True
-    )
-
-
-def announce_run(args: Args, run_dir: Path, envs, ckpt: Optional[dict], learner, device, backend: str):
-    RANKS.print(
-        f"{'resumed' if args.resume else 'run'} {run_dir}: {args.env_id}, {backend.upper()} simulation, "
-        f"{args.num_envs} envs{RANKS.split}, device {device}, iterations "
-        f"{learner.iteration + 1}..{args.num_iterations} of {args.batch_size} steps"
-    )
-    if args.resume and ckpt.get("ranks", 1) != RANKS.world:
-        RANKS.print(
-            f"note: the run went on {ckpt.get('ranks', 1)} rank(s) and now on {RANKS.world}: "
-            f"{envs.num_envs} of its {args.num_envs} envs each"
-        )
-
-
 class RunRecord(contextlib.AbstractContextManager):
     """What a run leaves on its main rank: TensorBoard scalars (wandb syncs them with --track), progress lines,
     checkpoints, and on an early stop the last checkpoint with the command that resumes it. A failed write, which
@@ -1514,6 +1454,20 @@ class RunRecord(contextlib.AbstractContextManager):
         self.start_time, self.start_step, self.start_iteration = time.time(), learner.global_step, learner.iteration
         self.writer = None
         threading.excepthook = report_writer_thread_errors
+        if args.track and RANKS.main:  # before the SummaryWriter, whose scalars wandb then syncs
+            try:
+                import wandb
+            except ImportError:
+                fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
+            project, entity = args.wandb_project_name, args.wandb_entity
+            wandb.init(
+                project=project,
+                entity=entity,
+                config=vars(args),
+                name=run_dir.name,
+                sync_tensorboard=True,
+                save_code=True,
+            )
         if RANKS.main:
             with self.errors():
                 self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
@@ -1626,10 +1580,9 @@ class Ranks:
         if self.world > 1:
             if device.type == "cuda":
                 torch.cuda.set_device(device)
+            backend = "nccl" if device.type == "cuda" else "gloo"
             with self.reaching_the_others():
-                torch.distributed.init_process_group(
-                    "nccl" if device.type == "cuda" else "gloo", timeout=datetime.timedelta(seconds=timeout)
-                )
+                torch.distributed.init_process_group(backend, timeout=datetime.timedelta(seconds=timeout))
 
     @contextlib.contextmanager
     def reaching_the_others(self):
