@@ -265,16 +265,14 @@ class EpisodeStats:
 
 def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, device):
     """Steps the envs (in this process, with ManiSkillVectorEnv's outputs) num_steps times; returns the state to go on
-    from, the episode stats and the seconds spent stepping. Values and log-probabilities come after, in one batch."""
-    stats, step_time, bounds = EpisodeStats(), 0.0, action_bounds(envs, device)
+    from and the episode stats. Values and log-probabilities come after, in one batch."""
+    stats, bounds = EpisodeStats(), action_bounds(envs, device)
     buf.final_values.zero_()
     for step in range(args.num_steps):
         buf.obs[step], buf.dones[step] = next_obs, next_done
         with torch.no_grad():
             buf.actions[step] = agent.get_action(next_obs)
-        step_start = time.perf_counter()
         obs, reward, terminations, truncations, infos = envs.step(torch.clamp(buf.actions[step], *bounds))
-        step_time += time.perf_counter() - step_start
         terminations = terminations.to(device)
         next_obs, next_done = obs.to(device), (terminations | truncations.to(device)).float()
         buf.rewards[step] = reward.to(device).view(-1) * args.reward_scale
@@ -290,7 +288,7 @@ def collect_rollout(agent, envs, buf: Rollout, next_obs, next_done, args: Args, 
         _, logprobs, _, values = agent.get_action_and_value(buf.obs.flatten(0, 1), buf.actions.flatten(0, 1))
     buf.logprobs.copy_(logprobs.view_as(buf.logprobs))
     buf.values.copy_(values.view_as(buf.values))
-    return next_obs, next_done, stats, step_time
+    return next_obs, next_done, stats
 
 
 # ----------------------------------------------------------------------------------------------------------------- GAE
@@ -431,7 +429,6 @@ class IterationResult:
     diverged: Optional[str]  # what became NaN or inf first, if anything
     mean_l2_coef: float
     rollout_time: float  # the rollout and GAE
-    env_step_time: float  # the envs' own share of the rollout
     update_time: float
 
 
@@ -468,7 +465,7 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
     mean_l2_coef = args.mean_l2_coef + args.mean_l2_growth * learner.global_step / 1e6
 
     rollout_start = time.time()
-    next_obs, next_done, episode_stats, step_time = envs.rollout(agent, buf, learner.next_obs, learner.next_done, args)
+    next_obs, next_done, episode_stats = envs.rollout(agent, buf, learner.next_obs, learner.next_done, args)
     gae_args = (args.gamma, args.gae_lambda, args.finite_horizon_gae)
     with torch.no_grad():
         next_value = agent.get_value(next_obs).view(-1)
@@ -485,7 +482,7 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
     if args.norm_obs:
         agent.obs_norm.update(buf.obs.flatten(0, 1))
     update_time = time.time() - update_start
-    return IterationResult(episode_stats, losses, diverged, mean_l2_coef, rollout_time, step_time, update_time)
+    return IterationResult(episode_stats, losses, diverged, mean_l2_coef, rollout_time, update_time)
 
 
 def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], device, backend: str):
@@ -527,7 +524,9 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], devi
         except EnvWorkerError as e:
             record.stop_with_checkpoint(str(e), 1)
         record.evaluate_and_checkpoint("final_ckpt.pt")
-    record.print_done()
+    took = datetime.timedelta(seconds=int(time.time() - record.start_time))
+    saved = f"; checkpoint {run_dir / 'final_ckpt.pt'}" if args.save_model else ""
+    RANKS.print(f"done: {learner.global_step} steps in {took}, {record.eval_summary}{saved}")
 
 
 # ---------------------------------------------------------------------------------------------------------------- main
@@ -807,25 +806,20 @@ TASK_ROBOTS = {
 }
 
 
-def task_robots(task_cls) -> list:
-    """The robot uids a task loads by default: TASK_ROBOTS, or the robot_uids default of the first __init__ (over the
-    class's bases) that has one; a uid, an agent class, or one per robot."""
-    for cls in task_cls.__mro__:
-        param = inspect.signature(cls.__init__).parameters.get("robot_uids") if "__init__" in vars(cls) else None
-        robots = TASK_ROBOTS.get(cls.__name__) or (param.default if param is not None else None)
-        if robots:
-            return list(robots) if isinstance(robots, (list, tuple)) else [robots]
-    return []
-
-
 def missing_assets(env_id: str) -> dict[str, list[str]]:
-    """ManiSkill's asset ids for the task and the robots it loads, each with its data sources not downloaded."""
+    """ManiSkill's asset ids for the task and the robots it loads by default, each with its data sources not
+    downloaded."""
     from mani_skill.agents import REGISTERED_AGENTS
     from mani_skill.utils import assets
     from mani_skill.utils.registration import REGISTERED_ENVS
 
-    spec = REGISTERED_ENVS[env_id]
-    robots = [r for r in task_robots(spec.cls) if r in REGISTERED_AGENTS]  # agent classes bring no assets
+    spec, robots = REGISTERED_ENVS[env_id], []
+    for cls in spec.cls.__mro__:  # TASK_ROBOTS, or the robot_uids default of the first __init__ that has one
+        param = inspect.signature(cls.__init__).parameters.get("robot_uids") if "__init__" in vars(cls) else None
+        if uids := TASK_ROBOTS.get(cls.__name__) or (param.default if param is not None else None):
+            robots = list(uids) if isinstance(uids, (list, tuple)) else [uids]  # uids, or agent classes (no assets)
+            break
+    robots = [r for r in robots if r in REGISTERED_AGENTS]
     ids = list(spec.asset_download_ids or []) + [i for r in robots for i in REGISTERED_AGENTS[r].asset_download_ids]
 
     def downloaded(source):  # ManiSkill's own check passes the empty folder that a failed download leaves
@@ -1053,10 +1047,8 @@ class LocalEnvs:
 
     def __init__(self, envs, device):
         self.envs, self.device, self.num_envs = envs, device, envs.num_envs
-        self.single_observation_space, self.single_action_space = (
-            envs.single_observation_space,
-            envs.single_action_space,
-        )
+        self.single_observation_space = envs.single_observation_space
+        self.single_action_space = envs.single_action_space
 
     def reset(self, seed: int) -> torch.Tensor:
         return self.envs.reset(seed=seed)[0].to(self.device)  # env i: seed + i
@@ -1144,24 +1136,25 @@ class EnvWorkerPool:
     def rollout(self, agent, buf, next_obs, next_done, args: Args):
         """collect_rollout in every worker at once, each over its own envs, into `buf`. The workers' seeds come from
         the trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
-        policy, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
+        policy = {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}  # numpy: see the messages
+        seeds = torch.randint(2**31 - 1, (len(self.groups),)).tolist()
         obs, done = next_obs.cpu().numpy(), next_done.cpu().numpy()
         messages = [RunRollout(policy, obs[g], done[g], args, seed) for g, seed in zip(self.groups, seeds, strict=True)]
         self._send(messages)
 
-        next_obs, next_done, stats, step_times = next_obs.clone(), next_done.clone(), EpisodeStats(), []
+        next_obs, next_done, stats = next_obs.clone(), next_done.clone(), EpisodeStats()
         for group, share in zip(self.groups, self._answers(), strict=True):
             for name, value in share.buf.items():
                 getattr(buf, name)[:, group] = torch.from_numpy(value)
             next_obs[group], next_done[group] = torch.from_numpy(share.next_obs), torch.from_numpy(share.next_done)
             stats.sums.update(share.stat_sums)
             stats.count += share.stat_count
-            step_times.append(share.step_time)
-        return next_obs, next_done, stats, float(np.mean(step_times))
+        return next_obs, next_done, stats
 
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
         """evaluate() in every worker at once on its own envs (env i reset with seed + i): all their episodes' means."""
-        self._send([Evaluate(policy_state(agent), num_eval_steps, seed + group.start) for group in self.groups])
+        policy = {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
+        self._send([Evaluate(policy, num_eval_steps, seed + group.start) for group in self.groups])
         results = self._answers(self.timeout * max(1.0, num_eval_steps / 100))  # a rollout's time per 100 steps
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
@@ -1248,10 +1241,10 @@ class RunRollout:
         obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
         buf = Rollout.empty(self.args.num_steps, envs.num_envs, obs_shape, act_shape, envs.device)
         next_obs, next_done = torch.from_numpy(self.next_obs), torch.from_numpy(self.next_done)
-        next_obs, next_done, stats, step_time = envs.rollout(agent, buf, next_obs, next_done, self.args)
+        next_obs, next_done, stats = envs.rollout(agent, buf, next_obs, next_done, self.args)
         columns = {f.name: getattr(buf, f.name).numpy() for f in fields(buf)}
         sums = {k: float(v) for k, v in stats.sums.items()}
-        return RolloutShare(columns, next_obs.numpy(), next_done.numpy(), sums, int(stats.count), step_time)
+        return RolloutShare(columns, next_obs.numpy(), next_done.numpy(), sums, int(stats.count))
 
 
 @dataclass
@@ -1279,7 +1272,6 @@ class RolloutShare:
     next_done: np.ndarray
     stat_sums: dict[str, float]
     stat_count: int
-    step_time: float
 
 
 @dataclass
@@ -1318,11 +1310,6 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     finally:
         if envs is not None:
             envs.close()
-
-
-def policy_state(agent) -> dict[str, np.ndarray]:
-    """The agent's weights as numpy arrays, to send to the CPU env workers."""
-    return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
 
 
 # ---------------------------------------------------------------------------- Checkpoints, evaluation outputs and logs
@@ -1459,15 +1446,9 @@ class RunRecord(contextlib.AbstractContextManager):
                 import wandb
             except ImportError:
                 fail("--track logs to Weights and Biases, which is not installed: pip install wandb")
-            project, entity = args.wandb_project_name, args.wandb_entity
-            wandb.init(
-                project=project,
-                entity=entity,
-                config=vars(args),
-                name=run_dir.name,
-                sync_tensorboard=True,
-                save_code=True,
-            )
+            project, entity, run_name = args.wandb_project_name, args.wandb_entity, run_dir.name
+            config = dict(config=vars(args), sync_tensorboard=True, save_code=True)
+            wandb.init(project=project, entity=entity, name=run_name, **config)
         if RANKS.main:
             with self.errors():
                 self.writer = SummaryWriter(str(run_dir), purge_step=purge_step)
@@ -1501,8 +1482,8 @@ class RunRecord(contextlib.AbstractContextManager):
         self.scalars("train", episode_stats.means(), step)
         self.scalars("losses", result.losses, step)
         self.scalars("charts", dict(learning_rate=lr, SPS=sps, mean_l2_coef=result.mean_l2_coef), step)
-        times = dict(rollout_time=result.rollout_time, env_step_time=result.env_step_time, step=step)
-        times |= dict(update_time=result.update_time, rollout_fps=args.batch_size / result.rollout_time)
+        times = dict(rollout_time=result.rollout_time, update_time=result.update_time, step=step)
+        times["rollout_fps"] = args.batch_size / result.rollout_time
         times |= {f"total_{k}": v for k, v in self.totals.items()}
         times["total_rollout+update_time"] = self.totals["rollout_time"] + self.totals["update_time"]
         self.scalars("time", times, step)
@@ -1521,11 +1502,6 @@ class RunRecord(contextlib.AbstractContextManager):
         elif code == 1:  # this rank's own failure; a signal is reported by the main rank
             print(f"error: {RANKS.tag}{reason}", file=sys.stderr)
         sys.exit(code)
-
-    def print_done(self):
-        took = datetime.timedelta(seconds=int(time.time() - self.start_time))
-        saved = f"; checkpoint {self.run_dir / 'final_ckpt.pt'}" if self.args.save_model else ""
-        RANKS.print(f"done: {self.learner.global_step} steps in {took}, {self.eval_summary}{saved}")
 
     @contextlib.contextmanager
     def errors(self):
