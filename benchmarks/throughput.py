@@ -1,31 +1,30 @@
-"""Raw simulator throughput against ppo.py's training throughput, for the same task, envs and wrappers.
+"""The simulator's limit against ppo.py's training speed, for the same task, envs and wrappers.
 
-    python benchmarks/throughput.py --env-id PushCube-v1 [--iterations 50] [--raw-steps 800] [-- ppo.py flags]
+    python benchmarks/throughput.py --env-id PushCube-v1 [--rounds 5] [--iterations 2] [--raw-steps 100] [-- flags]
 
-This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the two figures are taken
-in turns, in one process, over envs made alike (same backend, num_envs, wrappers and reconfiguration as ppo.py builds):
+This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the figures are taken in
+turns, in one process, over envs made alike (ppo.py's own makers, at the preset or the ppo.py flags given): each round
+measures
 
-- raw: `--raw-steps` env steps of random actions through envs.raw_step, which on CPU sends every worker its actions
-  and waits for all of them at every step, as gymnasium's AsyncVectorEnv does. On CPU these are workers of their own
-  whose envs step with torch's autograd bookkeeping on, as a plain gymnasium loop steps them, where ppo.py's workers
-  step under torch.inference_mode: the raw figure measures the machine and the simulator, not ppo.py.
-- training: one ppo.py iteration built from ppo.py's own functions as train() calls them (envs.rollout, compute_gae,
-  ppo_update with every core, and eval_envs.evaluate at iteration 1, every --eval-freq and after the last), so the
-  periodic evaluation is included; start-up, TensorBoard writes and checkpoints are not.
+- raw, the simulator's limit: the CPU envs stepped with random actions in a plain loop, one process per core, each
+  with its share of the envs, one torch thread, under torch.inference_mode as ppo.py's env workers step them (on GPU,
+  the envs in this process under inference_mode);
+- training: `--iterations` calls of ppo.train_iteration, the function train() calls for each iteration, on a learner
+  from ppo.make_learner. Its rollout SPS is the batch over the rollout's time (rollout and GAE), its update the
+  seconds of the PPO update. The evaluation train() runs every --eval-freq iterations is timed once and its share,
+  a --eval-freq-th of it per iteration, is added to the training time; start-up, TensorBoard and checkpoints are not.
 
-and this repeats `--iterations` times (the default 50 evaluates 3 times, near a full run's share). Printed: SPS of
-each, their ratio, and where the training time went.
+Printed per round and as the median (min-max) over the rounds: raw SPS, rollout SPS, update seconds per iteration,
+training SPS, and the ratios of rollout and training SPS to raw SPS of the same round.
 """
 
 import argparse
-import functools
-import os
+import multiprocessing as mp
+import statistics
 import sys
 import time
-from collections import Counter
 from pathlib import Path
 
-import gymnasium as gym
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -36,10 +35,9 @@ import ppo  # noqa: E402
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="PushCube-v1")
-    parser.add_argument("--iterations", type=int, default=50, help="training iterations, each beside raw steps")
-    parser.add_argument(
-        "--raw-steps", type=int, default=800, help="env steps (all envs) of each raw kind per iteration"
-    )
+    parser.add_argument("--rounds", type=int, default=5, help="rounds of raw steps then training iterations")
+    parser.add_argument("--iterations", type=int, default=2, help="training iterations per round")
+    parser.add_argument("--raw-steps", type=int, default=100, help="raw steps per env per round")
     parser.add_argument("ppo_flags", nargs="*", help="extra ppo.py flags (after --)")
     opts = parser.parse_args()
 
@@ -49,126 +47,136 @@ def main():
     args, backend = ppo.resolve_args(tyro.cli(ppo.Args, args=argv), torch.cuda.is_available(), ppo.flags_given(argv))
     ppo.check_task(args)  # as main() does: whole episodes unless --num-eval-steps is given
     device = torch.device("cuda" if backend == "gpu" else "cpu")
-    torch.manual_seed(args.seed)  # as main() does: the same policy and noise every time, so the figures repeat
-    torch.distributions.Distribution.set_default_validate_args(False)
-    if backend == "cpu":
-        torch.set_num_threads(1)
+    ppo.seed_everything(args, backend)
     envs = ppo.make_envs(args, backend, args.num_envs, device, for_eval=False)
     eval_envs = ppo.make_envs(args, backend, args.num_eval_envs, device, for_eval=True)
-    raw_envs = envs
+    raw = RawCPUEnvs(args) if backend == "cpu" else RawLocalEnvs(envs)
     try:
-        if isinstance(envs, ppo.EnvWorkerPool):
-            raw_envs = grad_mode_pool(args, envs)
-        report(opts, args, backend, device, envs, eval_envs, raw_envs)
+        rounds = measure(opts, args, backend, device, envs, eval_envs, raw)
     finally:
-        for e in {envs, eval_envs, raw_envs}:
-            e.close()
+        raw.close()
+        envs.close()
+        eval_envs.close()
+    report(opts, args, rounds)
 
 
-class GradModeEnv(gym.Wrapper):
-    """A CPU env made, reset and stepped outside torch.inference_mode, which ppo.py's env workers run in."""
-
-    def __init__(self, make_env):
-        with torch.inference_mode(False):
-            super().__init__(make_env())
-
-    def step(self, action):
-        with torch.inference_mode(False):
-            return self.env.step(action)
-
-    def reset(self, **kwargs):
-        with torch.inference_mode(False):
-            return self.env.reset(**kwargs)
-
-
-def grad_mode_pool(args, envs: "ppo.EnvWorkerPool"):
-    """As many env workers as `envs` has, with the same envs each, but GradModeEnvs."""
-    env_fns = [functools.partial(GradModeEnv, f) for f in ppo.cpu_env_fns(args, args.num_envs, for_eval=False)]
-    pool = ppo.EnvWorkerPool(
-        env_fns,
-        [args.seed + w for w in range(len(envs.groups))],
-        args.env_worker_timeout,
-        name="raw CPU env worker",
-        norm_obs=args.norm_obs,
-    )
-    pool.reset(args.seed)
-    return pool
-
-
-def report(opts, args, backend, device, envs, eval_envs, raw_envs):
-    agent = ppo.Agent(envs, args.norm_obs).to(device)
-    optimizer = torch.optim.Adam(agent.parameters(), lr=args.learning_rate, eps=1e-5, fused=True)
-    buf = ppo.Rollout.empty(
-        args.num_steps, args.num_envs, envs.single_observation_space.shape, envs.single_action_space.shape, device
-    )
-    low, high = ppo.action_bounds(envs, device)
-    random_actions = lambda n: low + (high - low) * torch.rand((n,) + low.shape, device=device)  # noqa: E731
-    next_obs = envs.reset(seed=args.seed).to(device)
-    next_done = torch.zeros(args.num_envs, device=device)
-    rollout_threads = torch.get_num_threads()
-    update_threads = len(os.sched_getaffinity(0)) if backend == "cpu" else rollout_threads
-    raw_iters = max(1, opts.raw_steps // args.num_envs)
-    seconds = Counter()
-
-    def timed(key, fn):
-        start = time.perf_counter()
-        out = fn()
-        seconds[key] += time.perf_counter() - start
-        return out
-
-    def raw():
-        for _ in range(raw_iters):
-            obs, _, term, trunc = raw_envs.raw_step(random_actions(args.num_envs))
-        return obs.to(device), (term | trunc).to(device).float()
-
-    def iteration(it):
-        nonlocal next_obs, next_done
-        if (it - 1) % args.eval_freq == 0:
-            timed("eval", lambda: eval_envs.evaluate(agent, args.num_eval_steps, args.seed))
-        agent.eval()
-        next_obs, next_done, _, step_time = timed(
-            "rollout", lambda: envs.rollout(agent, buf, next_obs, next_done, args)
+def measure(opts, args, backend: str, device, envs, eval_envs, raw) -> list[dict]:
+    learner = ppo.make_learner(args, envs, None, device)
+    update_threads = ppo.RANKS.cores() if backend == "cpu" else torch.get_num_threads()
+    start = time.perf_counter()
+    eval_envs.evaluate(learner.agent, args.num_eval_steps, seed=args.seed)
+    eval_share = (time.perf_counter() - start) / args.eval_freq  # per iteration
+    raw.steps(min(opts.raw_steps, 10))  # warm-up: the first steps of a new env are slower
+    ppo.train_iteration(learner, envs, args, update_threads)
+    rounds = []
+    for _ in range(opts.rounds):
+        raw_sps = raw.steps(opts.raw_steps)
+        rollout = update = 0.0
+        for _ in range(opts.iterations):
+            result = ppo.train_iteration(learner, envs, args, update_threads)
+            learner.iteration, learner.global_step = learner.iteration + 1, learner.global_step + args.batch_size
+            rollout, update = rollout + result.rollout_time, update + result.update_time
+        batch = opts.iterations * args.batch_size
+        training_sps = batch / (rollout + update + opts.iterations * eval_share)
+        rounds.append(
+            dict(raw=raw_sps, rollout=batch / rollout, update=update / opts.iterations, training=training_sps)
         )
-        seconds["env_step"] += step_time
-        with torch.no_grad():
-            advantages, returns = timed(
-                "rollout",
-                lambda: ppo.compute_gae(
-                    buf.rewards,
-                    buf.values,
-                    buf.dones,
-                    buf.final_values,
-                    agent.get_value(next_obs).view(-1),
-                    next_done,
-                    args.gamma,
-                    args.gae_lambda,
-                    args.finite_horizon_gae,
-                ),
-            )
-        agent.train()
-        torch.set_num_threads(update_threads)
-        timed("update", lambda: ppo.ppo_update(agent, optimizer, buf, advantages, returns, args))
-        torch.set_num_threads(rollout_threads)
-        if args.norm_obs:
-            timed("update", lambda: agent.obs_norm.update(buf.obs.flatten(0, 1)))
+        print(line(rounds[-1]), flush=True)
+    return rounds
 
-    raw()  # warm-up
-    for it in range(1, opts.iterations + 1):
-        raw_obs, raw_done = timed("raw", raw)
-        if raw_envs is envs:  # the raw steps moved the training envs on
-            next_obs, next_done = raw_obs, raw_done
-        iteration(it)
-    timed("eval", lambda: eval_envs.evaluate(agent, args.num_eval_steps, args.seed))  # train() ends with one
 
-    raw_steps = opts.iterations * raw_iters * args.num_envs
-    train_time = seconds["rollout"] + seconds["update"] + seconds["eval"]
-    raw_sps, train_sps = raw_steps / seconds["raw"], opts.iterations * args.batch_size / train_time
-    print(
-        f"{args.env_id}, {args.num_envs} envs, {opts.iterations} iterations: raw simulator {raw_sps:.0f} SPS, ppo.py "
-        f"training {train_sps:.0f} SPS, ratio {train_sps / raw_sps:.2f}. Training time: rollout "
-        f"{seconds['rollout'] / train_time:.0%} (stepping the envs {seconds['env_step'] / train_time:.0%}), update "
-        f"{seconds['update'] / train_time:.0%}, evaluation {seconds['eval'] / train_time:.0%}"
+def line(r: dict) -> str:
+    return (
+        f"raw {r['raw']:.0f} SPS | rollout {r['rollout']:.0f} SPS ({r['rollout'] / r['raw']:.2f}x raw) | update "
+        f"{r['update']:.2f} s/iteration | training {r['training']:.0f} SPS ({r['training'] / r['raw']:.2f}x raw)"
     )
+
+
+def report(opts, args, rounds: list[dict]):
+    def spread(values, digits=2):
+        return f"{statistics.median(values):.{digits}f} ({min(values):.{digits}f}-{max(values):.{digits}f})"
+
+    print(
+        f"{args.env_id}, {args.num_envs} envs, {args.num_steps} steps a rollout, {opts.rounds} rounds: median (min-max)"
+    )
+    for key, unit in [("raw", "SPS"), ("rollout", "SPS"), ("update", "s/iteration"), ("training", "SPS")]:
+        print(f"  {key:9s}{spread([r[key] for r in rounds], 2 if key == 'update' else 0)} {unit}")
+    for key in ("rollout", "training"):
+        print(f"  {key} / raw: {spread([r[key] / r['raw'] for r in rounds])}")
+
+
+def raw_worker(pipe, env_fns: list, seed: int):
+    """Steps its envs with random actions, when told how many steps, and answers with the seconds it took."""
+    torch.set_num_threads(1)
+    with torch.inference_mode():
+        envs = [make() for make in env_fns]
+        for i, env in enumerate(envs):
+            env.reset(seed=seed + i)
+            env.action_space.seed(seed + i)
+        pipe.send(None)
+        while (steps := pipe.recv()) is not None:
+            start = time.perf_counter()
+            for _ in range(steps):
+                for env in envs:
+                    _, _, terminated, truncated, _ = env.step(env.action_space.sample())
+                    if terminated or truncated:
+                        env.reset()
+            pipe.send(time.perf_counter() - start)
+        for env in envs:
+            env.close()
+
+
+class RawCPUEnvs:
+    """ppo.py's CPU envs in one plain-loop process per core, as many envs each as ppo.py's workers hold."""
+
+    def __init__(self, args):
+        self.num_envs = args.num_envs
+        workers = ppo.env_worker_count(args.num_envs, args.env_workers or ppo.RANKS.cores())
+        env_fns, share = ppo.cpu_env_fns(args, args.num_envs, for_eval=False), args.num_envs // workers
+        context = mp.get_context("forkserver")
+        self.pipes, self.processes = [], []
+        for w in range(workers):
+            pipe, child = context.Pipe()
+            worker_fns = env_fns[w * share : (w + 1) * share]
+            process = context.Process(target=raw_worker, args=(child, worker_fns, args.seed + w * share), daemon=True)
+            process.start()
+            self.pipes.append(pipe)
+            self.processes.append(process)
+        for pipe in self.pipes:
+            pipe.recv()
+
+    def steps(self, steps: int) -> float:
+        """SPS over all the envs: steps per env each, all processes at once."""
+        for pipe in self.pipes:
+            pipe.send(steps)
+        return steps * self.num_envs / max(pipe.recv() for pipe in self.pipes)
+
+    def close(self):
+        for pipe in self.pipes:
+            pipe.send(None)
+        for process in self.processes:
+            process.join()
+
+
+class RawLocalEnvs:
+    """The envs of this process (GPU simulation): random actions through ManiSkillVectorEnv, under inference_mode."""
+
+    def __init__(self, envs):
+        self.envs = envs.envs
+        self.low, self.high = ppo.action_bounds(envs, envs.device)
+
+    def steps(self, steps: int) -> float:
+        with torch.inference_mode():
+            start = time.perf_counter()
+            for _ in range(steps):
+                noise = torch.rand((self.envs.num_envs, *self.low.shape), device=self.low.device)
+                self.envs.step(self.low + (self.high - self.low) * noise)
+            if self.low.is_cuda:
+                torch.cuda.synchronize()
+            return steps * self.envs.num_envs / (time.perf_counter() - start)
+
+    def close(self):
+        """The envs are ppo.py's training envs, closed with them."""
 
 
 if __name__ == "__main__":
