@@ -39,7 +39,9 @@ def compare(a: dict, b: dict) -> tuple[list[str], bool]:
             lines.append(f"{tag}: identical, {len(a[tag])} values")
             continue
         same = False
-        diff = next((i for i, (x, y) in enumerate(zip(a[tag], b[tag])) if x != y), min(len(a[tag]), len(b[tag])))
+        diff = next(
+            (i for i, (x, y) in enumerate(zip(a[tag], b[tag], strict=False)) if x != y), min(len(a[tag]), len(b[tag]))
+        )
         first = a[tag][diff] if diff < len(a[tag]) else "nothing"
         second = b[tag][diff] if diff < len(b[tag]) else "nothing"
         lines.append(f"{tag}: DIFFERS at value {diff}: (step, value) {first} against {second}")

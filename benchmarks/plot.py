@@ -77,7 +77,7 @@ def grid(runs: list[Path], out: Path, until_minutes: float, title: str | None):
     cols = min(3, len(tasks))
     rows = math.ceil(len(tasks) / cols)
     fig, axes = plt.subplots(rows, cols, figsize=(4.6 * cols, 3.4 * rows), squeeze=False)
-    for ax, (task, task_runs) in zip(axes.flat, tasks.items()):
+    for ax, (task, task_runs) in zip(axes.flat, tasks.items(), strict=False):
         for run in task_runs:
             scalars = load_scalars(run)
             tag = "eval/success_once" if "eval/success_once" in scalars else "eval/return"

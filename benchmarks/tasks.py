@@ -8,8 +8,9 @@ Each task gets ppo.py's defaults but for the sizes of one short iteration (2 env
 each, 2 eval envs, an evaluation before and after it, no video), in a temporary directory, with no terminal on its
 standard input. A row: the task, its observation and action sizes (from the run's checkpoint), its max episode steps,
 the result and the seconds the run took. "trains and evaluates" means the run exited 0 and at least one evaluation
-episode finished with finite metrics; "missing assets" names the asset ids of the task and its robots that are not downloaded, as
-ppo.py finds them (ppo.missing_assets; the run is not started: with no terminal ppo.py would refuse in one line); "error" gives the run's last line.
+episode finished with finite metrics; "missing assets" names the asset ids of the task and its robots that are not
+downloaded, as ppo.py finds them (ppo.missing_assets; the run is not started: with no terminal ppo.py would refuse in
+one line); "error" gives the run's last line.
 """
 
 import argparse
