@@ -1431,7 +1431,7 @@ def eval_output_dir(args: Args) -> Path:
 class RunRecord(contextlib.AbstractContextManager):
     """What a run leaves on its main rank: TensorBoard scalars (wandb syncs them with --track), progress lines,
     checkpoints, and on an early stop the last checkpoint with the command that resumes it. A failed write, which
-    TensorBoard's thread raises at the next call, becomes a WriteError naming the event file."""
+    TensorBoard's thread raises at the next call or keeps for close, becomes a WriteError naming the event file."""
 
     def __init__(self, args: Args, run_dir: Path, learner: Learner, envs, eval_envs, purge_step: Optional[int]):
         from torch.utils.tensorboard import SummaryWriter
@@ -1439,8 +1439,8 @@ class RunRecord(contextlib.AbstractContextManager):
         self.args, self.run_dir, self.learner, self.envs, self.eval_envs = args, run_dir, learner, envs, eval_envs
         self.eval_summary, self.totals = "eval success_once nan", Counter()  # totals: upstream's time/total_* tags
         self.start_time, self.start_step, self.start_iteration = time.time(), learner.global_step, learner.iteration
-        self.writer = None
-        threading.excepthook = report_writer_thread_errors
+        self.writer, self.thread_error = None, None
+        threading.excepthook = self.keep_thread_error
         if args.track and RANKS.main:  # before the SummaryWriter, whose scalars wandb then syncs
             try:
                 import wandb
@@ -1503,11 +1503,22 @@ class RunRecord(contextlib.AbstractContextManager):
             print(f"error: {RANKS.tag}{reason}", file=sys.stderr)
         sys.exit(code)
 
+    def keep_thread_error(self, hook_args):
+        """threading.excepthook: the writer thread's failed write is kept for the main thread to report in one line at
+        its next write, close included (SummaryWriter.close would drop it); any other thread's: Python's report."""
+        if issubclass(hook_args.exc_type, OSError):
+            self.thread_error = hook_args.exc_value
+        else:
+            threading.__excepthook__(hook_args)
+
     @contextlib.contextmanager
     def errors(self):
         try:
             yield
+            if self.thread_error is not None:
+                raise self.thread_error
         except OSError as e:
+            self.thread_error = None
             files = sorted(self.run_dir.glob("events.out.tfevents.*"), key=lambda p: p.stat().st_mtime)
             raise WriteError(f"cannot write {files[-1] if files else self.run_dir} ({e.strerror or e})") from None
 
@@ -1524,17 +1535,6 @@ class RunRecord(contextlib.AbstractContextManager):
         # on the way out of a failure, the first error is the one to report
         with contextlib.suppress(WriteError) if exc_type else contextlib.nullcontext():
             self.write("close")
-
-
-def report_writer_thread_errors(hook_args):
-    """threading.excepthook: a thread's failed write gets one line, not a traceback; the main thread then stops with a
-    WriteError at its next log. Any other error of a thread: Python's own report."""
-    if issubclass(hook_args.exc_type, OSError):
-        name = hook_args.thread.name if hook_args.thread else "?"
-        error = f"{hook_args.exc_type.__name__}: {hook_args.exc_value}"
-        print(f"warning: thread {name} stopped on a failed write ({error})", file=sys.stderr, flush=True)
-    else:
-        threading.__excepthook__(hook_args)
 
 
 # ---------------------------------------------------------------------------------------------- Several ranks: torchrun
