@@ -324,7 +324,8 @@ def stopped_run(cwd: Path, args, action, timeout=90) -> Stopped:
         live.kill_all()
 
 
-def num_worker_processes(live: LiveRun) -> int:
+def num_worker_processes(live: LiveRun) -> list[psutil.Process]:
+    """The run's 2 env worker processes (WORKERS' --env-workers 2)."""
     workers = live.env_workers()
     assert len(workers) == 2, f"expected 2 env workers, found {[(w.pid, w.cmdline()) for w in workers]}"
     return workers

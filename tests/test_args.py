@@ -1,6 +1,6 @@
 """Args: the backend presets and the command-line flags that override them (resolve_args, flags_given)."""
 
-from dataclasses import fields
+from dataclasses import asdict
 
 import pytest
 
@@ -54,14 +54,53 @@ def test_a_flag_beats_the_tasks_value_which_beats_the_preset_which_beats_the_def
     assert (args.num_steps, args.gamma) == (20, 0.8), "the CPU entry stays off GPU simulation"
 
 
-def test_a_resumed_run_keeps_its_own_values_over_the_tasks(monkeypatch):
-    monkeypatch.setitem(ppo.TASK_SETTINGS, "PushCube-v1", dict(cpu=dict(gamma=0.95)))
-    resumed = ppo.Args(env_id="PushCube-v1", gamma=0.8, num_envs=4, num_steps=10, num_minibatches=2, update_epochs=1,
-                       mean_l2_coef=0.0)
-    args, _ = ppo.resolve_args(resumed, cuda_available=False, given=frozenset(f.name for f in fields(ppo.Args)))
-    assert args.gamma == 0.8, "main() counts every field of a resumed run as given"
+# ------------------------------------------------------------------------------------------------------ on --resume
+def checkpoint_of(**args) -> dict:
+    """A checkpoint of a run that trained 400 of its 1,000 steps with these args (the rest Args' defaults)."""
+    saved = ppo.Args(total_timesteps=1000, num_envs=2, num_steps=50, num_minibatches=2, update_epochs=1,
+                     mean_l2_coef=0.01, **args)
+    return dict(args=asdict(saved), iteration=4, global_step=400)
 
 
+def test_on_resume_a_flag_beats_the_checkpoint_which_beats_the_task_which_beats_the_preset(monkeypatch, capsys):
+    monkeypatch.setitem(ppo.TASK_SETTINGS, "PushCube-v1", dict(cpu=dict(gamma=0.95, num_steps=40)))
+    ckpt = checkpoint_of(env_id="PushCube-v1", gamma=0.9, seed=5)
+    del ckpt["args"]["num_steps"], ckpt["args"]["update_epochs"]  # fields the run's ppo.py did not have yet
+    cli = ppo.Args(resume="runs/x/final_ckpt.pt", seed=1)
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"resume", "seed"}), ckpt=ckpt)
+    assert args.seed == 1, "the flag"
+    assert (args.gamma, args.num_envs, args.total_timesteps) == (0.9, 2, 1000), "the checkpoint, over the task"
+    assert args.num_steps == 40, "the task, where the checkpoint has no value"
+    assert args.update_epochs == 8, "the preset, where neither has one"
+    lines = capsys.readouterr().out.splitlines()
+    assert lines == ["CPU simulation preset: update_epochs=8; PushCube-v1's own: num_steps=40",
+                     "resumed with the args of runs/x/final_ckpt.pt, and from the command line seed=1"], lines
+
+
+def test_resume_overrides_with_every_flag_given_even_at_its_default_value(capsys):
+    ckpt = checkpoint_of(anneal_lr=True, seed=5)
+    argv = ["--resume", "runs/x/final_ckpt.pt", "--total-timesteps", "10000000", "--no-anneal-lr", "--seed=1"]
+    cli = ppo.Args(resume="runs/x/final_ckpt.pt", total_timesteps=10_000_000, anneal_lr=False, seed=1)
+    assert ppo.flags_given(argv) == {"resume", "total_timesteps", "anneal_lr", "seed"}
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset(ppo.flags_given(argv)), ckpt=ckpt)
+    assert (args.total_timesteps, args.anneal_lr, args.seed) == (10_000_000, False, 1)
+    assert args.num_envs == 2, "a flag not given keeps the checkpoint's value"
+    assert args.resume == "runs/x/final_ckpt.pt" and args.checkpoint is None
+    assert args.num_iterations == 4 + (10_000_000 - 400) // 100, "the resumed run goes on from the checkpoint's step"
+    out = capsys.readouterr().out
+    assert "simulation preset" not in out, "every value came from the checkpoint or a flag"
+    assert "and from the command line seed=1, total_timesteps=10000000, anneal_lr=False" in out
+
+
+def test_resuming_a_checkpoint_from_before_the_mean_l2_penalty_keeps_it_off():
+    ckpt = checkpoint_of()
+    del ckpt["args"]["mean_l2_coef"]  # as written by ppo.py before the flag existed
+    cli = ppo.Args(resume="runs/x/final_ckpt.pt")
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"resume"}), ckpt=ckpt)
+    assert args.mean_l2_coef == 0.0, "the CPU preset's penalty would change the resumed run's loss"
+
+
+# ----------------------------------------------------------------------------------------------------------- others
 def test_cpu_default_num_envs_is_bounded():
     n = ppo.cpu_default_num_envs(num_eval_envs=8)
     assert 1 <= n <= 64

@@ -107,6 +107,14 @@ def test_no_vulkan_device(tmp_path):
     assert not list(tmp_path.rglob("*.pt"))
 
 
+def test_runs_being_a_file_fails_fast(tmp_path):
+    (tmp_path / "runs").write_text("not a directory")
+    result = run_ppo([*TINY, "--num-envs", "2", "--env-workers", "2", "--total-timesteps", "100"], tmp_path, timeout=120)
+    assert_user_error(result, "cannot write the run directory", "runs/PushCube-v1__")
+    assert "run runs/" not in result.stdout and "iter " not in result.stdout  # no env was built, no training began
+    assert (tmp_path / "runs").read_text() == "not a directory"
+
+
 # --------------------------------------------------------------------------------------------------------- checkpoints
 def test_checkpoint_missing(tmp_path):
     result = run_ppo([*TINY, "--evaluate", "--checkpoint", "does/not/exist.pt"], tmp_path, timeout=120)
@@ -129,14 +137,17 @@ def test_checkpoint_garbage_bytes(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
-@pytest.mark.parametrize("fraction", [0.5, 0.05])
-def test_checkpoint_truncated(tmp_path, trained_multi, fraction):
+@pytest.mark.parametrize("flag, fraction", [("--checkpoint", 0.5), ("--checkpoint", 0.05), ("--resume", 0.5)])
+def test_checkpoint_truncated(tmp_path, trained_multi, flag, fraction):
+    """Cut in its data or in its header; --checkpoint's file is read after the task's checks (for --evaluate as for
+    training), --resume's before them."""
     data = copy_checkpoint(trained_multi, tmp_path).read_bytes()
     cut = tmp_path / "truncated.pt"
     cut.write_bytes(data[: int(len(data) * fraction)])
-    result = run_ppo([*TINY, "--evaluate", "--checkpoint", str(cut)], tmp_path, timeout=120)
-    assert_user_error(result, str(cut), "cannot be read", "truncated")
-    assert not (tmp_path / "runs").exists()
+    extra = [*TINY, "--evaluate"] if flag == "--checkpoint" else ["--total-timesteps", "1000"]
+    result = run_ppo([*extra, flag, str(cut)], tmp_path, timeout=120)
+    assert_user_error(result, f"checkpoint {cut} cannot be read", "truncated")
+    assert not (tmp_path / "runs").exists(), "a run directory was made for a run that cannot start"
 
 
 def test_checkpoint_holding_a_non_dict(tmp_path):
@@ -201,8 +212,11 @@ def test_resume_from_a_bare_state_dict(tmp_path, trained_multi):
     assert_user_error(result, str(bare), "no training state", "--checkpoint")
 
 
-def test_resume_of_a_finished_run_asks_for_more_timesteps(tmp_path, trained_multi):
+def test_resume_of_a_finished_run_asks_for_more_timesteps_before_maniskill(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)  # 2 of 2 iterations done
-    result = run_ppo(["--resume", str(ckpt), "--num-eval-envs", "1"], tmp_path, timeout=180)
-    assert_user_error(result, "has already trained 400 of --total-timesteps 400 steps", "--total-timesteps")
-    assert not list(ckpt.parent.glob("events.out.tfevents.*"))
+    result = run_ppo(["--resume", str(ckpt)], tmp_path, timeout=120, python_flags=("-X", "importtime"))
+    assert_user_error(result, str(ckpt), "has already trained 400 of --total-timesteps 400 steps", "--total-timesteps")
+    mods = imported_modules(result.stderr)
+    assert "torch" in mods, "importtime output was not captured; the fail-fast check below would be vacuous"
+    assert not {m for m in mods if m.startswith(("mani_skill", "sapien"))}, "ManiSkill was loaded before failing"
+    assert not list(ckpt.parent.glob("events.out.tfevents.*")) and not (tmp_path / "runs").exists()

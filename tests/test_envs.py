@@ -3,6 +3,7 @@ one env per process would be, that the rollouts and evaluations the workers run 
 its envs, and the pool's protocol: a worker that dies, hangs or raises becomes one EnvWorkerError naming it."""
 
 import functools
+import math
 import os
 import re
 import signal
@@ -37,31 +38,39 @@ def make_pushcube(env_workers: int, for_eval: bool = False, **kwargs):
     return args, envs
 
 
-def _episode(env_workers: int, steps: int):
-    """Seeded reset and `steps` fixed random actions through 4 PushCube-v1 CPU envs in `env_workers` processes."""
-    _, envs = make_pushcube(env_workers)
+def first_episode(env_workers: int):
+    """A 50-step rollout from a seeded reset of 4 PushCube-v1 CPU envs in `env_workers` processes, by a policy whose
+    every action is one fixed vector: log std -inf (no noise) and a mean of its output layer's bias alone, since a
+    matmul's last bits depend on how many rows it has, and one process per env has 1 row where 2 of 2 have 2."""
+    args, envs = make_pushcube(env_workers, num_steps=50)
     try:
-        obs = envs.reset(seed=11)
-        actions = torch.rand((steps, 4) + envs.single_action_space.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
-        trace = [obs]
-        for t in range(steps):
-            trace += envs.raw_step(actions[t])
-        return trace, envs.single_observation_space
+        agent = ppo.Agent(envs)
+        with torch.no_grad():
+            agent.actor_logstd.fill_(-math.inf)
+            agent.actor_mean[-1].weight.zero_()
+            agent.actor_mean[-1].bias.copy_(torch.linspace(-0.8, 0.8, envs.single_action_space.shape[0]))
+        buf = ppo.Rollout.empty(50, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu")
+        _, next_done, _, _ = envs.rollout(agent, buf, envs.reset(seed=11), torch.zeros(4), args)
+        return buf, next_done, envs.single_observation_space
     finally:
         envs.close()
 
 
 def test_batched_env_workers_match_one_process_per_env():
     """The whole first episode (PushCube-v1's 50 steps, ending in truncation) is identical whether 4 envs run in 4
-    processes or 2 processes of 2: observations, rewards, terminations and truncations. (The next episodes' initial
-    states are not: unseeded resets draw from each worker process's torch RNG.)"""
-    one_each, space = _episode(env_workers=4, steps=50)
-    batched, space_batched = _episode(env_workers=2, steps=50)
-    assert space == space_batched and space.shape == one_each[0].shape[1:]
-    next_initial = -4  # the observation returned by the 50th step: the auto-reset's
-    for i, (a, b) in enumerate(zip(one_each, batched, strict=True)):
-        assert torch.equal(a, b) or i == len(batched) + next_initial, i
-    assert batched[-1].all() and not batched[-2].any()  # every episode truncated at step 50, none terminated
+    processes or 2 processes of 2: observations, rewards and episode ends. (The next episodes' initial states are not:
+    unseeded resets draw from each worker process's torch RNG.)"""
+    one_each, done_one_each, space = first_episode(env_workers=4)
+    batched, done_batched, space_batched = first_episode(env_workers=2)
+    assert space == space_batched and space.shape == one_each.obs.shape[2:]
+    assert torch.equal(one_each.actions, batched.actions) and one_each.actions.std() > 0.3  # the fixed vector
+    for name in ("obs", "rewards", "dones"):
+        assert torch.equal(getattr(one_each, name), getattr(batched, name)), name
+    assert torch.equal(one_each.final_values != 0, batched.final_values != 0)  # bootstrapped at the same steps
+    assert (batched.final_values[-1] != 0).all()
+    assert not torch.equal(batched.obs[-1, 0], batched.obs[-1, 1]) and batched.rewards.std() > 0  # 4 envs, moving
+    assert not batched.dones.any() and done_batched.all() and done_one_each.all()  # every episode truncated at 50
+    assert batched.rewards.std() > 0
 
 
 class CountingEnv(gym.Env):
@@ -123,14 +132,14 @@ class AutogradModeEnv(CountingEnv):
 
 def test_env_workers_step_their_envs_in_inference_mode():
     """ManiSkill's CPU step is many small tensor ops: the workers reset and step their envs under
-    torch.inference_mode, which skips autograd's bookkeeping of them, in rollouts and raw steps alike."""
+    torch.inference_mode, which skips autograd's bookkeeping of them."""
     env_fns = [functools.partial(AutogradModeEnv, i, 3, True) for i in range(2)]
     pool = ppo.EnvWorkerPool(env_fns, [1, 2], 60.0, name="worker", norm_obs=False)
     try:
         args = ppo.Args(num_steps=4)
         buf = ppo.Rollout.empty(args.num_steps, 2, (2,), (1,), "cpu")
         next_obs, *_ = pool.rollout(ppo.Agent(pool), buf, pool.reset(seed=0), torch.zeros(2), args)
-        seen = torch.cat([buf.obs.flatten(0, 1), next_obs, pool.raw_step(torch.zeros(2, 1))[0]])
+        seen = torch.cat([buf.obs.flatten(0, 1), next_obs])  # buf.obs[0]: the reset's
     finally:
         pool.close()
     assert seen.tolist() == [[1.0, 0.0]] * len(seen)
@@ -142,7 +151,7 @@ def test_env_workers_step_their_envs_in_inference_mode():
 def worker_rollouts():
     """Two rollouts of 60 steps (PushCube-v1 truncates at 50) in 2 workers of 2 envs with one policy from the same
     seeded reset and trainer seed, a third with another trainer seed, then the first one's actions replayed through
-    the workers' envs from the same reset."""
+    the same 4 envs in this process from the same reset."""
     args, envs = make_pushcube(2, num_steps=60, reward_scale=0.5)
     try:
         torch.manual_seed(0)
@@ -159,11 +168,15 @@ def worker_rollouts():
             return SimpleNamespace(buf=buf, initial=obs, out=out)
 
         first, again, other = rollout(0), rollout(0), rollout(1)
-        envs.reset(seed=11)
-        replayed = [envs.raw_step(torch.clamp(first.buf.actions[t], *bounds))[:2] for t in range(args.num_steps)]
-        return SimpleNamespace(agent=agent, first=first, again=again, other=other, replayed=replayed)
     finally:
         envs.close()
+    in_process = ppo.CPUEnvs(ppo.cpu_env_fns(args, 4, for_eval=False))  # the same 4 envs, reset as the workers' were
+    try:
+        in_process.reset(seed=11)
+        replayed = [in_process.step(torch.clamp(first.buf.actions[t], *bounds))[:2] for t in range(args.num_steps)]
+    finally:
+        in_process.close()
+    return SimpleNamespace(agent=agent, first=first, again=again, other=other, replayed=replayed)
 
 
 def test_worker_rollouts_hold_the_trainers_policy_and_their_envs_in_place(worker_rollouts):
