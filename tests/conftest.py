@@ -30,8 +30,26 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 # Tiny-but-real training settings: one PushCube episode (50-step horizon) per env per iteration, 2 iterations.
-TINY_TRAIN = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-steps", "50", "--num-minibatches", "2",
-              "--update-epochs", "2", "--num-eval-envs", "1", "--num-eval-steps", "50", "--eval-freq", "1", "--seed", "3"]
+TINY_TRAIN = [
+    "--env-id",
+    "PushCube-v1",
+    "--sim-backend",
+    "cpu",
+    "--num-steps",
+    "50",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--num-eval-steps",
+    "50",
+    "--eval-freq",
+    "1",
+    "--seed",
+    "3",
+]
 
 
 @dataclass
@@ -47,8 +65,10 @@ class Result:
         return lines[-1] if lines else ""
 
     def describe(self) -> str:
-        return (f"rc={self.returncode} in {self.elapsed:.1f}s\n--- stdout (tail) ---\n{self.stdout[-3000:]}\n"
-                f"--- stderr (tail) ---\n{self.stderr[-3000:]}")
+        return (
+            f"rc={self.returncode} in {self.elapsed:.1f}s\n--- stdout (tail) ---\n{self.stdout[-3000:]}\n"
+            f"--- stderr (tail) ---\n{self.stderr[-3000:]}"
+        )
 
 
 def run_ppo(args, cwd, env=None, timeout=240, python_flags=(), script=PPO_PATH) -> Result:
@@ -60,8 +80,15 @@ def run_ppo(args, cwd, env=None, timeout=240, python_flags=(), script=PPO_PATH) 
     cwd = Path(cwd)
     cwd.mkdir(parents=True, exist_ok=True)
     start = time.time()
-    proc = subprocess.run([sys.executable, *python_flags, str(script), *map(str, args)], cwd=cwd, env=full_env,
-                          stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=timeout)  # no terminal
+    proc = subprocess.run(
+        [sys.executable, *python_flags, str(script), *map(str, args)],
+        cwd=cwd,
+        env=full_env,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )  # no terminal
     return Result(proc.returncode, proc.stdout, proc.stderr, time.time() - start, cwd)
 
 
@@ -159,13 +186,33 @@ def trained_single_novideo_again(tmp_path_factory) -> TrainedRun:
 
 
 # ----------------------------------------------------------------------------------- the stopped and resumed runs
-BASE = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-eval-envs", "1", "--num-steps", "50",
-        "--num-minibatches", "2", "--no-capture-video"]
+BASE = [
+    "--env-id",
+    "PushCube-v1",
+    "--sim-backend",
+    "cpu",
+    "--num-eval-envs",
+    "1",
+    "--num-steps",
+    "50",
+    "--num-minibatches",
+    "2",
+    "--no-capture-video",
+]
 WORKERS = BASE + ["--num-envs", "2", "--env-workers", "2"]  # one env worker process per env: the EnvWorkerPool path
 BATCH = 100  # 2 envs * 50 steps
 # A and B of the resume tests: 4 iterations, a checkpoint before each (ckpt_<k+1>.pt holds k completed iterations)
-RESUME_ARGS = WORKERS + ["--total-timesteps", "400", "--eval-freq", "1", "--seed", "5", "--anneal-lr",
-                         "--mean-l2-growth", "100"]  # the pull's coefficient: 0.01 + 100 * steps / 1e6
+RESUME_ARGS = WORKERS + [
+    "--total-timesteps",
+    "400",
+    "--eval-freq",
+    "1",
+    "--seed",
+    "5",
+    "--anneal-lr",
+    "--mean-l2-growth",
+    "100",
+]  # the pull's coefficient: 0.01 + 100 * steps / 1e6
 # runs that the tests stop long before their end; no evaluation after the first
 LONG_ARGS = WORKERS + ["--total-timesteps", "100000", "--eval-freq", "1000", "--seed", "7"]
 ITER_LINE = re.compile(r"^iter (\d+)/(\d+) \| step (\d+)", re.M)
@@ -189,8 +236,14 @@ class LiveRun:
         env.pop("CUDA_VISIBLE_DEVICES", None)
         self.start = time.time()
         with open(self.out_path, "w") as out, open(self.err_path, "w") as err:
-            self.proc = subprocess.Popen([*launcher, str(PPO_PATH), *map(str, args)], cwd=self.cwd, env=env,
-                                         stdout=out, stderr=err, start_new_session=True)
+            self.proc = subprocess.Popen(
+                [*launcher, str(PPO_PATH), *map(str, args)],
+                cwd=self.cwd,
+                env=env,
+                stdout=out,
+                stderr=err,
+                start_new_session=True,
+            )
         self.seen: dict[int, psutil.Process] = {}  # every descendant seen while the run was alive
         self.main = psutil.Process(self.proc.pid)
 
@@ -215,7 +268,9 @@ class LiveRun:
     def wait_for(self, pattern: str, timeout: float):
         deadline = time.time() + timeout
         while pattern not in self.stdout():
-            assert self.proc.poll() is None, f"ppo.py exited (rc={self.proc.returncode}) before {pattern!r}\n{self.describe()}"
+            assert self.proc.poll() is None, (
+                f"ppo.py exited (rc={self.proc.returncode}) before {pattern!r}\n{self.describe()}"
+            )
             assert time.time() < deadline, f"no {pattern!r} within {timeout}s\n{self.describe()}"
             self.record_descendants()
             time.sleep(0.05)
@@ -308,7 +363,7 @@ class Stopped:
         iters = [int(m.group(1)) for m in ITER_LINE.finditer(result.stdout)]
         self.completed = max(iters) if iters else 0  # iterations whose "iter" line was printed
         self.last_ckpt_path = self.run_dir / "last_ckpt.pt"
-        self.last_ckpt = (torch.load(self.last_ckpt_path, weights_only=True) if self.last_ckpt_path.is_file() else None)
+        self.last_ckpt = torch.load(self.last_ckpt_path, weights_only=True) if self.last_ckpt_path.is_file() else None
 
 
 def stopped_run(cwd: Path, args, action, timeout=90) -> Stopped:

@@ -16,8 +16,9 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
-import ppo  # noqa: E402
 from test_distributed import fixed_batch, obs_batches, update  # noqa: E402
+
+import ppo  # noqa: E402
 
 
 def main():
@@ -55,8 +56,9 @@ def main():
 def agent_spaces():
     from types import SimpleNamespace
 
-    return SimpleNamespace(single_observation_space=SimpleNamespace(shape=(6,)),
-                           single_action_space=SimpleNamespace(shape=(2,)))
+    return SimpleNamespace(
+        single_observation_space=SimpleNamespace(shape=(6,)), single_action_space=SimpleNamespace(shape=(2,))
+    )
 
 
 if __name__ == "__main__":

@@ -1,4 +1,5 @@
-"""The Agent section: architecture, orthogonal initialisation, the Gaussian policy's outputs; and a side-effect-free import."""
+"""The Agent section: architecture, orthogonal initialisation, the Gaussian policy's outputs; and a side-effect-free
+import."""
 
 import math
 import os
@@ -11,9 +12,9 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
+from conftest import REPO
 
 import ppo
-from conftest import REPO
 
 OBS_DIM, ACT_DIM = 11, 3
 
@@ -58,14 +59,14 @@ def assert_orthogonal_with_gain(weight: torch.Tensor, gain: float):
     w = weight.detach().double()
     gram = w @ w.T if w.shape[0] <= w.shape[1] else w.T @ w  # the smaller dimension's Gram matrix
     eye = torch.eye(gram.shape[0], dtype=torch.float64)
-    torch.testing.assert_close(gram, gain ** 2 * eye, atol=1e-5 * max(1.0, gain ** 2), rtol=0)
+    torch.testing.assert_close(gram, gain**2 * eye, atol=1e-5 * max(1.0, gain**2), rtol=0)
 
 
 @pytest.mark.parametrize("net, out_gain", [("critic", 1.0), ("actor_mean", 0.01 * math.sqrt(2))])
 def test_orthogonal_init_gains_and_zero_biases(agent, net, out_gain):
     layers = linears(getattr(agent, net))
     gains = [math.sqrt(2)] * 3 + [out_gain]
-    for lin, gain in zip(layers, gains):
+    for lin, gain in zip(layers, gains, strict=True):
         assert_orthogonal_with_gain(lin.weight, gain)
         assert torch.count_nonzero(lin.bias) == 0
 
@@ -156,18 +157,24 @@ def test_logprob_gradients_reach_actor_and_logstd_only():
 
 def test_default_agent_holds_upstreams_weights_only():
     """Upstream's checkpoints (bare state_dicts) load as they are: normalisation adds its buffers only when asked."""
-    upstream = {"actor_logstd"} | {f"{net}.{i}.{p}" for net in ("critic", "actor_mean") for i in (0, 2, 4, 6)
-                                   for p in ("weight", "bias")}
+    upstream = {"actor_logstd"} | {
+        f"{net}.{i}.{p}" for net in ("critic", "actor_mean") for i in (0, 2, 4, 6) for p in ("weight", "bias")
+    }
     assert set(ppo.Agent(fake_envs()).state_dict()) == upstream
     assert set(ppo.Agent(fake_envs(), norm_obs=True).state_dict()) == upstream | {
-        "obs_norm.mean", "obs_norm.var", "obs_norm.count"}
+        "obs_norm.mean",
+        "obs_norm.var",
+        "obs_norm.count",
+    }
 
 
 def test_obs_norm_holds_the_mean_and_variance_of_every_batch_so_far():
     torch.manual_seed(4)
     norm = ppo.ObsNorm(OBS_DIM)
-    batches = [torch.randn(n, OBS_DIM) * torch.linspace(0.01, 3, OBS_DIM) + shift for n, shift in
-               ((50, 0.0), (200, 2.0), (30, -5.0))]  # batches of other sizes, scales and means
+    batches = [
+        torch.randn(n, OBS_DIM) * torch.linspace(0.01, 3, OBS_DIM) + shift
+        for n, shift in ((50, 0.0), (200, 2.0), (30, -5.0))
+    ]  # batches of other sizes, scales and means
     for batch in batches:
         norm.update(batch)
     seen = torch.cat(batches).double()
@@ -193,12 +200,19 @@ def test_both_networks_see_the_normalised_observations_clipped():
 
 def test_import_has_no_side_effects(tmp_path):
     """`import ppo` must not parse sys.argv, import ManiSkill or build envs, nor write runs/."""
-    code = ("import sys; import ppo; "
-            "assert 'mani_skill.envs' not in sys.modules and 'sapien' not in sys.modules, 'import pulled in ManiSkill'; "
-            "print('imported', ppo.Args().env_id)")
-    proc = subprocess.run([sys.executable, "-c", code, "--bogus-flag", "--num-envs", "0", "--env-id", "Nope-v0"],
-                          cwd=tmp_path, env={**os.environ, "PYTHONPATH": str(REPO)},
-                          capture_output=True, text=True, timeout=120)
+    code = (
+        "import sys; import ppo; "
+        "assert 'mani_skill.envs' not in sys.modules and 'sapien' not in sys.modules, 'import pulled in ManiSkill'; "
+        "print('imported', ppo.Args().env_id)"
+    )
+    proc = subprocess.run(
+        [sys.executable, "-c", code, "--bogus-flag", "--num-envs", "0", "--env-id", "Nope-v0"],
+        cwd=tmp_path,
+        env={**os.environ, "PYTHONPATH": str(REPO)},
+        capture_output=True,
+        text=True,
+        timeout=120,
+    )
     assert proc.returncode == 0, proc.stderr
     assert "imported PickCube-v1" in proc.stdout
     assert "error:" not in proc.stderr and "Traceback" not in proc.stderr

@@ -57,8 +57,9 @@ def test_a_flag_beats_the_tasks_value_which_beats_the_preset_which_beats_the_def
 # ------------------------------------------------------------------------------------------------------ on --resume
 def checkpoint_of(**args) -> dict:
     """A checkpoint of a run that trained 400 of its 1,000 steps with these args (the rest Args' defaults)."""
-    saved = ppo.Args(total_timesteps=1000, num_envs=2, num_steps=50, num_minibatches=2, update_epochs=1,
-                     mean_l2_coef=0.01, **args)
+    saved = ppo.Args(
+        total_timesteps=1000, num_envs=2, num_steps=50, num_minibatches=2, update_epochs=1, mean_l2_coef=0.01, **args
+    )
     return dict(args=asdict(saved), iteration=4, global_step=400)
 
 
@@ -73,8 +74,10 @@ def test_on_resume_a_flag_beats_the_checkpoint_which_beats_the_task_which_beats_
     assert args.num_steps == 40, "the task, where the checkpoint has no value"
     assert args.update_epochs == 8, "the preset, where neither has one"
     lines = capsys.readouterr().out.splitlines()
-    assert lines == ["CPU simulation preset: update_epochs=8; PushCube-v1's own: num_steps=40",
-                     "resumed with the args of runs/x/final_ckpt.pt, and from the command line seed=1"], lines
+    assert lines == [
+        "CPU simulation preset: update_epochs=8; PushCube-v1's own: num_steps=40",
+        "resumed with the args of runs/x/final_ckpt.pt, and from the command line seed=1",
+    ], lines
 
 
 def test_resume_overrides_with_every_flag_given_even_at_its_default_value(capsys):
@@ -130,13 +133,16 @@ def test_gpu_refuses_reconfiguring_envs_with_partial_resets(case, capsys):
     assert "--sim-backend cpu" in error
 
 
-@pytest.mark.parametrize("overrides", [
-    dict(reconfiguration_freq=5, partial_reset=False),  # no partial resets
-    dict(reconfiguration_freq=0),  # never reconfigured
-    dict(reconfiguration_freq=5, num_envs=1, num_minibatches=1),  # one env may be
-    dict(eval_partial_reset=True, eval_reconfiguration_freq=0),
-    dict(eval_partial_reset=True, num_eval_envs=1),
-])
+@pytest.mark.parametrize(
+    "overrides",
+    [
+        dict(reconfiguration_freq=5, partial_reset=False),  # no partial resets
+        dict(reconfiguration_freq=0),  # never reconfigured
+        dict(reconfiguration_freq=5, num_envs=1, num_minibatches=1),  # one env may be
+        dict(eval_partial_reset=True, eval_reconfiguration_freq=0),
+        dict(eval_partial_reset=True, num_eval_envs=1),
+    ],
+)
 def test_gpu_accepts_what_maniskill_accepts(overrides):
     _, backend = ppo.resolve_args(ppo.Args(**overrides), cuda_available=True)
     assert backend == "gpu"
@@ -157,8 +163,9 @@ def test_evaluate_on_gpu_checks_only_the_eval_envs():
 
 def torchrun_rank(monkeypatch, rank: int, local_world: int, world: int):
     """This process as rank `rank` of a torchrun job of `world` ranks, `local_world` of them on this node."""
-    environ = dict(RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank % local_world),
-                   LOCAL_WORLD_SIZE=str(local_world))
+    environ = dict(
+        RANK=str(rank), WORLD_SIZE=str(world), LOCAL_RANK=str(rank % local_world), LOCAL_WORLD_SIZE=str(local_world)
+    )
     monkeypatch.setattr(ppo, "RANKS", ppo.Ranks(environ))
 
 
@@ -172,8 +179,10 @@ def test_more_ranks_on_a_node_than_gpus_is_refused_on_every_rank(monkeypatch, ca
         ppo.resolve_args(ppo.Args(sim_backend="cpu", num_envs=4), cuda_available=True)
     assert exit_.value.code == 1
     lines = capsys.readouterr().err.strip().splitlines()
-    assert lines == [f"error: rank {rank}: this node has 1 GPU(s) for the 2 ranks torchrun started on it; pass "
-                     "--nproc-per-node at most 1, or --no-cuda to train on CPU"]
+    assert lines == [
+        f"error: rank {rank}: this node has 1 GPU(s) for the 2 ranks torchrun started on it; pass "
+        "--nproc-per-node at most 1, or --no-cuda to train on CPU"
+    ]
 
 
 @pytest.mark.parametrize("cuda, gpus", [(True, 2), (False, 1)])

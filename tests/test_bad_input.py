@@ -8,11 +8,21 @@ import sys
 from pathlib import Path
 
 import pytest
-
 from conftest import PPO_PATH, assert_user_error, run_ppo
 
-TINY = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-steps", "50", "--num-minibatches", "2",
-        "--num-eval-envs", "1", "--no-capture-video"]
+TINY = [
+    "--env-id",
+    "PushCube-v1",
+    "--sim-backend",
+    "cpu",
+    "--num-steps",
+    "50",
+    "--num-minibatches",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--no-capture-video",
+]
 
 
 def copy_checkpoint(trained, tmp_path, name="final_ckpt.pt") -> Path:
@@ -39,27 +49,43 @@ CHEAP = {
     "num_steps_0": (["--num-envs", "2", "--num-steps", "0"], ["--num-steps must be at least 1"]),
     "update_epochs_0": (["--num-envs", "2", "--update-epochs", "0"], ["--update-epochs must be at least 1"]),
     "eval_freq_0": (["--num-envs", "2", "--eval-freq", "0"], ["--eval-freq must be at least 1"]),
-    "less_than_one_batch": (["--num-envs", "2", "--num-steps", "50", "--total-timesteps", "99"],
-                            ["--total-timesteps 99", "less than one batch", "100"]),
-    "not_divisible": (["--num-envs", "2", "--num-steps", "50", "--num-minibatches", "3", "--total-timesteps", "1000"],
-                      ["batch size 100", "not divisible by --num-minibatches 3"]),
+    "less_than_one_batch": (
+        ["--num-envs", "2", "--num-steps", "50", "--total-timesteps", "99"],
+        ["--total-timesteps 99", "less than one batch", "100"],
+    ),
+    "not_divisible": (
+        ["--num-envs", "2", "--num-steps", "50", "--num-minibatches", "3", "--total-timesteps", "1000"],
+        ["batch size 100", "not divisible by --num-minibatches 3"],
+    ),
     "evaluate_without_checkpoint": (["--evaluate"], ["--evaluate", "--checkpoint"]),
-    "rank_timeout_0": (["--num-envs", "2", "--rank-timeout", "0"],
-                       ["--rank-timeout must be a positive number of seconds", "got 0.0"]),
-    "negative_env_worker_timeout": (["--num-envs", "2", "--env-worker-timeout", "-1"],
-                                    ["--env-worker-timeout must be a positive number of seconds", "got -1.0"]),
-    "negative_mean_l2_coef": (["--num-envs", "2", "--mean-l2-coef", "-1e-3"],
-                              ["--mean-l2-coef must be 0 (off) or positive", "got -0.001"]),
-    "negative_mean_l2_growth": (["--num-envs", "2", "--mean-l2-growth", "-0.5"],
-                                ["--mean-l2-growth must be 0 (off) or positive", "got -0.5"]),
+    "rank_timeout_0": (
+        ["--num-envs", "2", "--rank-timeout", "0"],
+        ["--rank-timeout must be a positive number of seconds", "got 0.0"],
+    ),
+    "negative_env_worker_timeout": (
+        ["--num-envs", "2", "--env-worker-timeout", "-1"],
+        ["--env-worker-timeout must be a positive number of seconds", "got -1.0"],
+    ),
+    "negative_mean_l2_coef": (
+        ["--num-envs", "2", "--mean-l2-coef", "-1e-3"],
+        ["--mean-l2-coef must be 0 (off) or positive", "got -0.001"],
+    ),
+    "negative_mean_l2_growth": (
+        ["--num-envs", "2", "--mean-l2-growth", "-0.5"],
+        ["--mean-l2-growth must be 0 (off) or positive", "got -0.5"],
+    ),
 }
 
 
 @pytest.mark.parametrize("case", list(CHEAP))
 def test_cheap_validation_fails_before_maniskill_is_loaded(tmp_path, case):
     args, fragments = CHEAP[case]
-    result = run_ppo(["--env-id", "PushCube-v1", "--sim-backend", "cpu", *args], tmp_path, timeout=120,
-                     python_flags=("-X", "importtime"))
+    result = run_ppo(
+        ["--env-id", "PushCube-v1", "--sim-backend", "cpu", *args],
+        tmp_path,
+        timeout=120,
+        python_flags=("-X", "importtime"),
+    )
     assert_user_error(result, *fragments)
     mods = imported_modules(result.stderr)
     assert "torch" in mods, "importtime output was not captured; the fail-fast check below would be vacuous"
@@ -74,8 +100,13 @@ def test_help_into_a_pipe_whose_reader_left_ends_quietly(tmp_path):
     os.close(read_end)
     with open(tmp_path / "stderr", "w+") as stderr:
         try:
-            proc = subprocess.run([sys.executable, str(PPO_PATH), "--help"], stdout=write_end, stderr=stderr,
-                                  stdin=subprocess.DEVNULL, timeout=120)
+            proc = subprocess.run(
+                [sys.executable, str(PPO_PATH), "--help"],
+                stdout=write_end,
+                stderr=stderr,
+                stdin=subprocess.DEVNULL,
+                timeout=120,
+            )
         finally:
             os.close(write_end)
         stderr.seek(0)
@@ -86,16 +117,31 @@ def test_help_into_a_pipe_whose_reader_left_ends_quietly(tmp_path):
 
 # ------------------------------------------------------------------------------------------------------- env id / mode
 def test_unknown_env_id_suggests_the_close_match(tmp_path):
-    result = run_ppo(["--env-id", "PushCub-v1", "--num-envs", "2", "--num-steps", "50", "--total-timesteps", "100",
-                      "--num-minibatches", "2"], tmp_path, timeout=120)
+    result = run_ppo(
+        [
+            "--env-id",
+            "PushCub-v1",
+            "--num-envs",
+            "2",
+            "--num-steps",
+            "50",
+            "--total-timesteps",
+            "100",
+            "--num-minibatches",
+            "2",
+        ],
+        tmp_path,
+        timeout=120,
+    )
     last = assert_user_error(result, "unknown --env-id", "PushCub-v1")
     assert "did you mean" in last and "PushCube-v1" in last
     assert not (tmp_path / "runs").exists()
 
 
 def test_unknown_control_mode(tmp_path):
-    result = run_ppo([*TINY, "--num-envs", "1", "--total-timesteps", "50", "--control-mode", "bogus_mode"], tmp_path,
-                     timeout=180)
+    result = run_ppo(
+        [*TINY, "--num-envs", "1", "--total-timesteps", "50", "--control-mode", "bogus_mode"], tmp_path, timeout=180
+    )
     assert_user_error(result, "--control-mode bogus_mode", "not supported by PushCube-v1", "pd_joint_delta_pos")
 
 
@@ -109,7 +155,9 @@ def test_no_vulkan_device(tmp_path):
 
 def test_runs_being_a_file_fails_fast(tmp_path):
     (tmp_path / "runs").write_text("not a directory")
-    result = run_ppo([*TINY, "--num-envs", "2", "--env-workers", "2", "--total-timesteps", "100"], tmp_path, timeout=120)
+    result = run_ppo(
+        [*TINY, "--num-envs", "2", "--env-workers", "2", "--total-timesteps", "100"], tmp_path, timeout=120
+    )
     assert_user_error(result, "cannot write the run directory", "runs/PushCube-v1__")
     assert "run runs/" not in result.stdout and "iter " not in result.stdout  # no env was built, no training began
     assert (tmp_path / "runs").read_text() == "not a directory"
@@ -123,8 +171,9 @@ def test_checkpoint_missing(tmp_path):
 
 
 def test_checkpoint_missing_when_training(tmp_path):
-    result = run_ppo([*TINY, "--num-envs", "1", "--total-timesteps", "50", "--checkpoint", "nope.pt"], tmp_path,
-                     timeout=120)
+    result = run_ppo(
+        [*TINY, "--num-envs", "1", "--total-timesteps", "50", "--checkpoint", "nope.pt"], tmp_path, timeout=120
+    )
     assert_user_error(result, "nope.pt", "does not exist")
     assert not (tmp_path / "runs").exists()
 
@@ -169,8 +218,21 @@ def test_checkpoint_for_another_task_on_evaluate(tmp_path, trained_multi):
 
 def test_checkpoint_for_another_action_dim_on_train(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)
-    result = run_ppo([*TINY, "--num-envs", "1", "--total-timesteps", "50", "--control-mode", "pd_ee_delta_pos",
-                      "--checkpoint", str(ckpt)], tmp_path, timeout=180)
+    result = run_ppo(
+        [
+            *TINY,
+            "--num-envs",
+            "1",
+            "--total-timesteps",
+            "50",
+            "--control-mode",
+            "pd_ee_delta_pos",
+            "--checkpoint",
+            str(ckpt),
+        ],
+        tmp_path,
+        timeout=180,
+    )
     last = assert_user_error(result, "was made for observations", "--control-mode")
     assert "actions" in last
     assert not list(tmp_path.rglob("events.out.tfevents.*"))  # failed before training began

@@ -11,7 +11,6 @@ from types import SimpleNamespace
 
 import pytest
 import torch
-
 from conftest import (
     BATCH,
     ITER_LINE,
@@ -67,7 +66,9 @@ def test_interrupted_run_matches_the_uninterrupted_one_up_to_the_interruption(ru
     k = interrupted_b.completed
     a_ckpt = torch.load(run_a[1] / f"ckpt_{k + 1}.pt", weights_only=True)
     b_ckpt = interrupted_b.last_ckpt
-    assert (a_ckpt["iteration"], a_ckpt["global_step"]) == (b_ckpt["iteration"], b_ckpt["global_step"]) == (k, k * BATCH)
+    assert (
+        (a_ckpt["iteration"], a_ckpt["global_step"]) == (b_ckpt["iteration"], b_ckpt["global_step"]) == (k, k * BATCH)
+    )
     assert_same_tensors(a_ckpt["agent"], b_ckpt["agent"])
     assert adam_steps(a_ckpt) == adam_steps(b_ckpt)
     for i, state in a_ckpt["optimizer"]["state"].items():
@@ -95,7 +96,9 @@ def test_resume_restores_the_cuda_rng_states_of_the_gpus_still_visible(monkeypat
     monkeypatch.setattr(torch.cuda, "device_count", lambda: 1)
     monkeypatch.setattr(torch.cuda, "set_rng_state", set_rng_state)
     monkeypatch.setattr(torch.cuda.random, "set_rng_state", set_rng_state)  # what set_rng_state_all calls
-    state = ppo.rng_state() | dict(cuda=[torch.full((16,), 1, dtype=torch.uint8), torch.full((16,), 2, dtype=torch.uint8)])
+    state = ppo.rng_state() | dict(
+        cuda=[torch.full((16,), 1, dtype=torch.uint8), torch.full((16,), 2, dtype=torch.uint8)]
+    )
     ppo.set_rng_state(state)  # saved on 2 GPUs, resumed on 1
     assert [(device, int(s[0])) for device, s in calls] == [(0, 1)]
     assert torch.equal(torch.get_rng_state(), state["torch"])
@@ -106,7 +109,9 @@ def test_resumed_tensorboard_curves_have_no_duplicate_steps(interrupted_b, resum
     files = sorted(interrupted_b.run_dir.glob("events.out.tfevents.*"))
     assert len(files) == len(events_before) + 1 == 2, files  # the resumed run appended one event file
     # the resumed writer purges whatever the interrupted run logged after the checkpoint's step
-    assert [step for step, _ in read_scalars(files[-1], raw=True)[SESSION_START]] == [interrupted_b.completed * BATCH + 1]
+    assert [step for step, _ in read_scalars(files[-1], raw=True)[SESSION_START]] == [
+        interrupted_b.completed * BATCH + 1
+    ]
     expected = [BATCH * i for i in range(1, 5)]
     for tag in ("losses/value_loss", "losses/policy_loss", "charts/learning_rate"):
         assert raw_steps(interrupted_b.run_dir, tag) == expected, tag  # even before TensorBoard's purging
@@ -151,7 +156,6 @@ def test_resume_of_a_finished_run_logs_each_eval_step_once(extended_then_sigterm
     assert (stopped.run_dir / "ckpt_6.pt").exists()
 
 
-
 # --------------------------------------------------------------------------- resume with another batch size
 @pytest.fixture(scope="module", params=[4, 1], ids=["larger_batch", "smaller_batch"])
 def resized(request, tmp_path_factory, run_a):
@@ -162,8 +166,11 @@ def resized(request, tmp_path_factory, run_a):
     cwd = tmp_path_factory.mktemp(f"resized_{num_envs}")
     run_dir = copy_run(run_a[1], cwd)
     before = {p.name: p.read_bytes() for p in run_dir.glob("ckpt_*.pt")}
-    result = run_ppo(["--resume", f"runs/{run_dir.name}/final_ckpt.pt", "--num-envs", num_envs,
-                      "--total-timesteps", total], cwd, timeout=240)
+    result = run_ppo(
+        ["--resume", f"runs/{run_dir.name}/final_ckpt.pt", "--num-envs", num_envs, "--total-timesteps", total],
+        cwd,
+        timeout=240,
+    )
     assert result.returncode == 0, result.describe()
     return SimpleNamespace(result=result, run_dir=run_dir, before=before, batch=50 * num_envs, total=total)
 
@@ -172,7 +179,9 @@ def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would
     lines = [m.groups() for m in ITER_LINE.finditer(resized.result.stdout)]
     steps = list(range(400 + resized.batch, resized.total + 1, resized.batch))
     last = 4 + len(steps)
-    assert lines == [(str(i), str(last), str(s)) for i, s in zip(range(5, last + 1), steps)], resized.result.stdout
+    assert lines == [(str(i), str(last), str(s)) for i, s in zip(range(5, last + 1), steps, strict=True)], (
+        resized.result.stdout
+    )
     assert "Traceback" not in resized.result.stderr
     final = torch.load(resized.run_dir / "final_ckpt.pt", weights_only=True)
     assert final["global_step"] == resized.total and final["iteration"] == last
@@ -196,7 +205,6 @@ def test_resume_with_another_batch_size_writes_new_checkpoints_only(resized):
         assert (resized.run_dir / name).read_bytes() == data, f"{name} was overwritten"
     for i in range(6, last + 1):
         assert torch.load(resized.run_dir / f"ckpt_{i}.pt", weights_only=True)["iteration"] == i - 1
-
 
 
 # ------------------------------------------------------------------------------------------------- atomic writes

@@ -12,14 +12,14 @@ import subprocess
 import sys
 import time
 from pathlib import Path
+from types import SimpleNamespace
 
 import psutil
 import pytest
 import torch
-from types import SimpleNamespace
+from conftest import PPO_PATH, read_scalars, run_ppo
 
 import ppo
-from conftest import PPO_PATH, REPO, read_scalars, run_ppo
 
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
 
@@ -28,8 +28,9 @@ TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--np
 def fixed_batch():
     """An agent and a rollout of 16 steps of 4 envs (6-dim observations, 2-dim actions), all from fixed seeds."""
     torch.manual_seed(0)
-    envs = SimpleNamespace(single_observation_space=SimpleNamespace(shape=(6,)),
-                           single_action_space=SimpleNamespace(shape=(2,)))
+    envs = SimpleNamespace(
+        single_observation_space=SimpleNamespace(shape=(6,)), single_action_space=SimpleNamespace(shape=(2,))
+    )
     agent = ppo.Agent(envs)
     g = torch.Generator().manual_seed(1)
     buf = ppo.Rollout.empty(16, 4, (6,), (2,), "cpu")
@@ -54,12 +55,15 @@ def update(agent, buf, advantages, returns, target_kl) -> int:
 def kl_of_each_share_after_one_step():
     agent, buf, advantages, returns = fixed_batch()
     update_args = ppo.Args(num_minibatches=1, update_epochs=1, target_kl=None, learning_rate=1e-3, mean_l2_coef=0.01)
-    ppo.ppo_update(agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns,
-                   update_args)
+    ppo.ppo_update(
+        agent, torch.optim.Adam(agent.parameters(), lr=1e-3, eps=1e-5), buf, advantages, returns, update_args
+    )
     kls = []
     for share in (slice(0, 2), slice(2, 4)):
         with torch.no_grad():
-            _, logprob, _, _ = agent.get_action_and_value(buf.obs[:, share].flatten(0, 1), buf.actions[:, share].flatten(0, 1))
+            _, logprob, _, _ = agent.get_action_and_value(
+                buf.obs[:, share].flatten(0, 1), buf.actions[:, share].flatten(0, 1)
+            )
         logratio = logprob - buf.logprobs[:, share].flatten()
         kls.append(float(((logratio.exp() - 1) - logratio).mean()))
     return kls
@@ -67,8 +71,13 @@ def kl_of_each_share_after_one_step():
 
 def two_rank_check(tmp_path, check, *extra):
     """tests/ddp_checks.py CHECK under torchrun: what each of the 2 ranks ended with."""
-    result = subprocess.run([*TORCHRUN, str(Path(__file__).with_name("ddp_checks.py")), check, str(tmp_path), *extra],
-                            capture_output=True, text=True, timeout=180, cwd=tmp_path)
+    result = subprocess.run(
+        [*TORCHRUN, str(Path(__file__).with_name("ddp_checks.py")), check, str(tmp_path), *extra],
+        capture_output=True,
+        text=True,
+        timeout=180,
+        cwd=tmp_path,
+    )
     assert result.returncode == 0, result.stdout + result.stderr
     return [torch.load(tmp_path / f"rank{r}.pt") for r in range(2)]
 
@@ -127,18 +136,47 @@ def test_every_rank_names_a_new_run_with_rank_0s_time(tmp_path):
 # ------------------------------------------------------------------------------------------- real 2-rank PushCube runs
 # 4 envs over 2 ranks: each rank's 2 in a CPU env worker of its own (the node's 2 cores split between the ranks).
 # 4 iterations of 200 steps (all ranks' envs), a checkpoint at each.
-RUN = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-envs", "4", "--num-steps", "50",
-       "--num-minibatches", "2", "--update-epochs", "2", "--num-eval-envs", "1", "--eval-freq", "1",
-       "--no-capture-video", "--seed", "4"]
+RUN = [
+    "--env-id",
+    "PushCube-v1",
+    "--sim-backend",
+    "cpu",
+    "--num-envs",
+    "4",
+    "--num-steps",
+    "50",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--eval-freq",
+    "1",
+    "--no-capture-video",
+    "--seed",
+    "4",
+]
 ITER_LINE = re.compile(r"^iter (\d+)/(\d+) \| step (\d+)", re.M)
 
 
 def torchrun(args, cwd, timeout=300, script=PPO_PATH):
     start = time.time()
-    proc = subprocess.run([*TORCHRUN, str(script), *args], cwd=cwd, stdin=subprocess.DEVNULL, capture_output=True,
-                          text=True, timeout=timeout)
-    return SimpleNamespace(returncode=proc.returncode, stdout=proc.stdout, stderr=proc.stderr, elapsed=time.time() - start,
-                           describe=lambda: f"rc={proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}")
+    proc = subprocess.run(
+        [*TORCHRUN, str(script), *args],
+        cwd=cwd,
+        stdin=subprocess.DEVNULL,
+        capture_output=True,
+        text=True,
+        timeout=timeout,
+    )
+    return SimpleNamespace(
+        returncode=proc.returncode,
+        stdout=proc.stdout,
+        stderr=proc.stderr,
+        elapsed=time.time() - start,
+        describe=lambda: f"rc={proc.returncode}\n{proc.stdout[-3000:]}\n{proc.stderr[-3000:]}",
+    )
 
 
 @pytest.fixture(scope="module")
@@ -171,20 +209,36 @@ def test_each_rank_records_its_training_videos_into_its_own_folder(two_ranks):
 
 def test_a_two_rank_checkpoint_evaluates_in_one_process(two_ranks):
     cwd, run_dir, _ = two_ranks
-    result = run_ppo(["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-eval-envs", "1", "--evaluate",
-                      "--no-save-trajectory", "--checkpoint", str(run_dir / "final_ckpt.pt")], cwd, timeout=180)
+    result = run_ppo(
+        [
+            "--env-id",
+            "PushCube-v1",
+            "--sim-backend",
+            "cpu",
+            "--num-eval-envs",
+            "1",
+            "--evaluate",
+            "--no-save-trajectory",
+            "--checkpoint",
+            str(run_dir / "final_ckpt.pt"),
+        ],
+        cwd,
+        timeout=180,
+    )
     assert result.returncode == 0, result.describe()
     assert (run_dir / "final_ckpt.eval.json").is_file()
 
 
 def test_uneven_env_split_is_one_error_printed_once(tmp_path):
-    result = torchrun(RUN + ["--num-envs", "3", "--num-minibatches", "1", "--total-timesteps", "600"], tmp_path,
-                      timeout=120)
+    result = torchrun(
+        RUN + ["--num-envs", "3", "--num-minibatches", "1", "--total-timesteps", "600"], tmp_path, timeout=120
+    )
     assert result.returncode != 0
-    lines = [l for l in result.stderr.splitlines() if l.startswith("error:")]
-    assert lines == ["error: --num-envs 3 does not split evenly over the 2 ranks of this torchrun job; pick a multiple "
-                     "of 2"], result.describe()
-    assert "Traceback (most recent call last):\n  File \"" + str(PPO_PATH) not in result.stderr
+    lines = [line for line in result.stderr.splitlines() if line.startswith("error:")]
+    assert lines == [
+        "error: --num-envs 3 does not split evenly over the 2 ranks of this torchrun job; pick a multiple of 2"
+    ], result.describe()
+    assert 'Traceback (most recent call last):\n  File "' + str(PPO_PATH) not in result.stderr
 
 
 def test_one_process_a_node_downloads_missing_assets_while_the_others_wait(tmp_path, monkeypatch):
@@ -224,8 +278,13 @@ def live_job(cwd, args, action, timeout=120):
         signalled = time.time()
         action(live, ranks)
         result = live.finish(timeout)
-        return SimpleNamespace(result=result, seconds=time.time() - signalled, survivors=live.survivors(),
-                               seen=len(live.seen), run_dir=cwd / "runs" / args[args.index("--exp-name") + 1])
+        return SimpleNamespace(
+            result=result,
+            seconds=time.time() - signalled,
+            survivors=live.survivors(),
+            seen=len(live.seen),
+            run_dir=cwd / "runs" / args[args.index("--exp-name") + 1],
+        )
     finally:
         live.kill_all()
 
@@ -236,17 +295,21 @@ LONG = RUN + ["--total-timesteps", "100000", "--eval-freq", "1000"]
 @pytest.fixture(scope="module")
 def ctrl_c(tmp_path_factory):
     """Ctrl-C in the terminal: SIGINT to torchrun's process group; torchrun passes it on to every rank."""
-    return live_job(tmp_path_factory.mktemp("ctrl_c"), LONG + ["--exp-name", "stop"],
-                    lambda live, ranks: os.killpg(live.proc.pid, signal.SIGINT))
+    return live_job(
+        tmp_path_factory.mktemp("ctrl_c"),
+        LONG + ["--exp-name", "stop"],
+        lambda live, ranks: os.killpg(live.proc.pid, signal.SIGINT),
+    )
 
 
 def test_ctrl_c_stops_every_rank_after_the_same_iteration(ctrl_c):
     result = ctrl_c.result
     assert ctrl_c.seconds < 30, "torchrun's grace period before its SIGKILL is 30 s"
-    assert "Traceback (most recent call last):\n  File \"" + str(PPO_PATH) not in result.stderr, result.stderr
+    assert 'Traceback (most recent call last):\n  File "' + str(PPO_PATH) not in result.stderr, result.stderr
     assert result.stderr.count("stopped by SIGINT") == 1, result.stderr  # said once, by the main rank
-    assert re.search(r"^resume with: torchrun --nproc-per-node 2 ppo\.py --resume runs/stop/last_ckpt\.pt$",
-                     result.stderr, re.M), result.stderr
+    assert re.search(
+        r"^resume with: torchrun --nproc-per-node 2 ppo\.py --resume runs/stop/last_ckpt\.pt$", result.stderr, re.M
+    ), result.stderr
     codes = re.findall(r"exitcode\s*:\s*(-?\d+)", result.stderr)
     assert codes == [] or set(codes) == {"130"}, codes  # torchrun reports the ranks that ended non-zero: 130 each
     ckpt = torch.load(ctrl_c.run_dir / "last_ckpt.pt", weights_only=True)
@@ -281,7 +344,9 @@ def test_a_rank_that_dies_ends_the_job_with_nothing_left_running(tmp_path):
     assert job.seconds < 60, f"{job.seconds:.0f}s from the rank's death to the job's end"
     assert f'File "{PPO_PATH}"' not in job.result.stderr, job.result.stderr  # the surviving rank's exit is clean
     errors = [line for line in job.result.stderr.splitlines() if line.startswith("error:")]
-    assert len(errors) == 1 and errors[0].startswith("error: rank 0: lost the other ranks of this torchrun job ("), errors
+    assert len(errors) == 1 and errors[0].startswith("error: rank 0: lost the other ranks of this torchrun job ("), (
+        errors
+    )
     assert job.seen >= 6 and job.survivors == [], job.survivors
     checkpoints = sorted(job.run_dir.glob("ckpt_*.pt"))
     assert checkpoints and torch.load(checkpoints[-1], weights_only=True)["iteration"] == 0  # --eval-freq 1000

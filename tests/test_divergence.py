@@ -5,9 +5,7 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import pytest
 import torch
-
 from conftest import BASE, Result, run_ppo, single_run_dir
 
 
@@ -32,6 +30,7 @@ def test_a_loss_that_overflows_stops_training_with_the_last_good_checkpoint(tmp_
     # lr 1e30 makes Adam's first steps move the weights by ~1e30: the next minibatch's loss is inf, and the weights in
     # memory are already ruined, so only a checkpoint from before them may remain. (The "gradients" and "parameters"
     # flags are hardly reachable from the CLI: the next minibatch's loss overflows first.)
-    result = run_ppo(BASE + ["--num-envs", "1", "--total-timesteps", "100", "--learning-rate", "1e30"], tmp_path,
-                     timeout=180)
+    result = run_ppo(
+        BASE + ["--num-envs", "1", "--total-timesteps", "100", "--learning-rate", "1e30"], tmp_path, timeout=180
+    )
     assert_diverged_cleanly(result, single_run_dir(tmp_path), "loss")

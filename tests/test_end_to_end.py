@@ -8,11 +8,17 @@ import math
 
 import pytest
 import torch
-
 from conftest import MULTI, _train, assert_user_error, read_scalars, run_ppo
 
-REQUIRED_TAGS = ["eval/success_once", "eval/return", "losses/value_loss", "losses/policy_loss", "losses/approx_kl",
-                 "charts/SPS", "train/return"]
+REQUIRED_TAGS = [
+    "eval/success_once",
+    "eval/return",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/approx_kl",
+    "charts/SPS",
+    "train/return",
+]
 CKPT_KEYS = {"agent", "optimizer", "args", "global_step", "iteration", "obs_shape", "act_shape"}
 
 
@@ -51,7 +57,7 @@ def test_time_split_is_consistent(trained):
     scalars = read_scalars(trained.run_dir)
     rollout, stepping = scalars["time/rollout_time"], scalars["time/env_step_time"]
     assert [s for s, _ in rollout] == [s for s, _ in stepping] and len(stepping) == 2
-    assert all(0 < t_step <= t_rollout for (_, t_rollout), (_, t_step) in zip(rollout, stepping))
+    assert all(0 < t_step <= t_rollout for (_, t_rollout), (_, t_step) in zip(rollout, stepping, strict=True))
 
 
 def test_no_gymnasium_mask_keys_logged_as_metrics(trained_multi):
@@ -103,8 +109,10 @@ def test_checkpoint_loads_into_a_fresh_agent(trained_multi):
     import ppo
 
     ckpt = torch.load(trained_multi.run_dir / "final_ckpt.pt", weights_only=True)
-    envs = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["obs_shape"])),
-                           single_action_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["act_shape"])))
+    envs = SimpleNamespace(
+        single_observation_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["obs_shape"])),
+        single_action_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["act_shape"])),
+    )
     agent = ppo.Agent(envs)
     ppo.load_agent(agent, ckpt, "final_ckpt.pt", envs)
     torch.testing.assert_close(agent.actor_logstd.detach(), ckpt["agent"]["actor_logstd"], rtol=0, atol=0)
@@ -112,12 +120,25 @@ def test_checkpoint_loads_into_a_fresh_agent(trained_multi):
 
 def test_norm_obs_learns_its_statistics_and_evaluates_only_with_them(tmp_path_factory):
     run = _train(tmp_path_factory, "norm_obs", MULTI + ["--norm-obs"])  # in env workers: they normalise too
-    first, final = (torch.load(run.run_dir / name, weights_only=True)["agent"] for name in ("ckpt_1.pt", "final_ckpt.pt"))
+    first, final = (
+        torch.load(run.run_dir / name, weights_only=True)["agent"] for name in ("ckpt_1.pt", "final_ckpt.pt")
+    )
     assert int(first["obs_norm.count"]) == 0 and int(final["obs_norm.count"]) == 400  # after each update
     assert final["obs_norm.mean"].abs().max() > 0 and not torch.equal(final["obs_norm.var"], first["obs_norm.var"])
     rel = (run.run_dir / "final_ckpt.pt").relative_to(run.result.cwd)
-    evaluate = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--evaluate", "--checkpoint", str(rel),
-                "--num-eval-envs", "1", "--no-capture-video", "--no-save-trajectory"]
+    evaluate = [
+        "--env-id",
+        "PushCube-v1",
+        "--sim-backend",
+        "cpu",
+        "--evaluate",
+        "--checkpoint",
+        str(rel),
+        "--num-eval-envs",
+        "1",
+        "--no-capture-video",
+        "--no-save-trajectory",
+    ]
     assert_user_error(run_ppo(evaluate, run.result.cwd, timeout=180), "does not fit", "--norm-obs")
     result = run_ppo(evaluate + ["--norm-obs"], run.result.cwd, timeout=180)
     assert result.returncode == 0, result.describe()
@@ -127,8 +148,22 @@ def test_norm_obs_learns_its_statistics_and_evaluates_only_with_them(tmp_path_fa
 def evaluated(trained_multi):
     ckpt = trained_multi.run_dir / "final_ckpt.pt"
     rel = ckpt.relative_to(trained_multi.result.cwd)  # the documented runs/<run>/final_ckpt.pt form
-    result = run_ppo(["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--evaluate", "--checkpoint", str(rel),
-                      "--num-eval-envs", "1", "--no-capture-video"], trained_multi.result.cwd, timeout=180)
+    result = run_ppo(
+        [
+            "--env-id",
+            "PushCube-v1",
+            "--sim-backend",
+            "cpu",
+            "--evaluate",
+            "--checkpoint",
+            str(rel),
+            "--num-eval-envs",
+            "1",
+            "--no-capture-video",
+        ],
+        trained_multi.result.cwd,
+        timeout=180,
+    )
     return result, ckpt
 
 
@@ -149,7 +184,7 @@ def test_evaluate_writes_metrics_beside_the_checkpoint(evaluated):
 def test_evaluate_prints_the_metrics_it_writes(evaluated):
     result, ckpt = evaluated
     metrics = json.loads((ckpt.parent / "final_ckpt.eval.json").read_text())
-    printed = json.loads(result.stdout[result.stdout.index("{"): result.stdout.rindex("}") + 1])
+    printed = json.loads(result.stdout[result.stdout.index("{") : result.stdout.rindex("}") + 1])
     assert printed["success_once"] == metrics["success_once"]
     assert printed["num_episodes"] == metrics["num_episodes"]
 
@@ -206,8 +241,21 @@ def test_resume_keeps_every_video_of_the_run_and_adds_its_own(tmp_path):
     def videos(run_dir):
         return {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest() for p in run_dir.rglob("*.mp4")}
 
-    first = run_ppo(TINY_TRAIN + ["--num-envs", "1", "--total-timesteps", "50", "--capture-video",
-                                  "--save-train-video-freq", "1", "--exp-name", "v"], tmp_path)
+    first = run_ppo(
+        TINY_TRAIN
+        + [
+            "--num-envs",
+            "1",
+            "--total-timesteps",
+            "50",
+            "--capture-video",
+            "--save-train-video-freq",
+            "1",
+            "--exp-name",
+            "v",
+        ],
+        tmp_path,
+    )
     assert first.returncode == 0, first.describe()
     run_dir = tmp_path / "runs" / "v"
     before = videos(run_dir)

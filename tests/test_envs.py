@@ -18,9 +18,20 @@ import torch
 import ppo
 
 
-@pytest.mark.parametrize("num_envs, max_workers, expected", [
-    (16, 2, 2), (16, 3, 2), (16, 16, 16), (16, 64, 16), (8, 4, 4), (2, 2, 2), (7, 2, 1), (9, 4, 3), (1, 8, 1),
-])
+@pytest.mark.parametrize(
+    "num_envs, max_workers, expected",
+    [
+        (16, 2, 2),
+        (16, 3, 2),
+        (16, 16, 16),
+        (16, 64, 16),
+        (8, 4, 4),
+        (2, 2, 2),
+        (7, 2, 1),
+        (9, 4, 3),
+        (1, 8, 1),
+    ],
+)
 def test_env_worker_count_shares_the_envs_evenly(num_envs, max_workers, expected):
     workers = ppo.env_worker_count(num_envs, max_workers)
     assert workers == expected
@@ -29,10 +40,19 @@ def test_env_worker_count_shares_the_envs_evenly(num_envs, max_workers, expected
 
 def make_pushcube(env_workers: int, for_eval: bool = False, **kwargs):
     """4 PushCube-v1 CPU envs (training or eval) in `env_workers` processes."""
-    args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, num_eval_envs=4,
-                                              num_eval_steps=50, env_workers=env_workers, capture_video=False,
-                                              **kwargs),
-                                     cuda_available=False)
+    args, backend = ppo.resolve_args(
+        ppo.Args(
+            env_id="PushCube-v1",
+            sim_backend="cpu",
+            num_envs=4,
+            num_eval_envs=4,
+            num_eval_steps=50,
+            env_workers=env_workers,
+            capture_video=False,
+            **kwargs,
+        ),
+        cuda_available=False,
+    )
     envs = ppo.make_envs(args, backend, 4, torch.device("cpu"), for_eval=for_eval)
     assert envs.num_envs == 4 and len(envs.processes) == env_workers == len(envs.groups)
     return args, envs
@@ -93,7 +113,11 @@ class CountingEnv(gym.Env):
     def step(self, action):
         self.t += 1
         end = self.t == self.length
-        info = dict(episode=dict(success_once=self.env_id == 1, return_=np.float32(10 * self.env_id + self.t))) if end else {}
+        info = (
+            dict(episode=dict(success_once=self.env_id == 1, return_=np.float32(10 * self.env_id + self.t)))
+            if end
+            else {}
+        )
         return self.obs(), float(self.env_id), end and not self.truncates, end and self.truncates, info
 
 
@@ -160,8 +184,9 @@ def worker_rollouts():
         bounds = ppo.action_bounds(envs, "cpu")
 
         def rollout(trainer_seed):
-            buf = ppo.Rollout.empty(args.num_steps, 4, envs.single_observation_space.shape,
-                                    envs.single_action_space.shape, "cpu")
+            buf = ppo.Rollout.empty(
+                args.num_steps, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu"
+            )
             obs = envs.reset(seed=11)
             torch.manual_seed(trainer_seed)
             out = envs.rollout(agent, buf, obs, torch.zeros(4), args)
@@ -244,15 +269,19 @@ def test_a_worker_that_raises_is_named_and_the_pool_closes():
     try:
         buf = ppo.Rollout.empty(5, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu")
         wrong_obs = torch.zeros(4, 3)  # not PushCube-v1's observation size: collect_rollout raises in the workers
-        with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 0 \(pid {processes[0].pid}\) failed: RuntimeError"):
+        with pytest.raises(
+            ppo.EnvWorkerError, match=rf"^CPU env worker 0 \(pid {processes[0].pid}\) failed: RuntimeError"
+        ):
             envs.rollout(ppo.Agent(envs), buf, wrong_obs, torch.zeros(4), args)
     finally:
         envs.close()
     assert not any(p.is_alive() for p in processes)
 
 
-@pytest.mark.parametrize("sig, message", [(signal.SIGKILL, "died with exit code -9"),
-                                          (signal.SIGSTOP, "did not answer within 2s (--env-worker-timeout)")])
+@pytest.mark.parametrize(
+    "sig, message",
+    [(signal.SIGKILL, "died with exit code -9"), (signal.SIGSTOP, "did not answer within 2s (--env-worker-timeout)")],
+)
 def test_a_worker_that_dies_or_hangs_is_named_and_the_pool_closes(sig, message):
     _, envs = make_pushcube(2)  # the default timeout while the workers build their envs: slow on a loaded machine
     processes = list(envs.processes)
@@ -261,7 +290,9 @@ def test_a_worker_that_dies_or_hangs_is_named_and_the_pool_closes(sig, message):
         envs.timeout = 2.0
         os.kill(processes[1].pid, sig)
         start = time.time()
-        with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 1 \(pid {processes[1].pid}\) {re.escape(message)}"):
+        with pytest.raises(
+            ppo.EnvWorkerError, match=rf"^CPU env worker 1 \(pid {processes[1].pid}\) {re.escape(message)}"
+        ):
             envs.reset(seed=0)
         assert time.time() - start < 10
     finally:

@@ -34,8 +34,11 @@ def reference_gae(rewards, values, dones, final_values, next_value, next_done, g
                 cont = 1.0 - float(next_done[env])
             else:
                 cont = 1.0 - float(dones[t + 1, env])
-            delta = float(rewards[t, env]) + gamma * boot_value(t, values, dones, final_values, next_value, next_done,
-                                                               env) - float(values[t, env])
+            delta = (
+                float(rewards[t, env])
+                + gamma * boot_value(t, values, dones, final_values, next_value, next_done, env)
+                - float(values[t, env])
+            )
             running = delta + gamma * lam * cont * running
             adv[t, env] = running
     return adv
@@ -51,8 +54,8 @@ def reference_finite_horizon_gae(rewards, values, dones, final_values, next_valu
             n = episode_end(t, dones, next_done, env) - t
             num = den = 0.0
             for k in range(1, n + 1):
-                g = sum(gamma ** i * float(rewards[t + i, env]) for i in range(k))
-                g += gamma ** k * boot_value(t + k - 1, values, dones, final_values, next_value, next_done, env)
+                g = sum(gamma**i * float(rewards[t + i, env]) for i in range(k))
+                g += gamma**k * boot_value(t + k - 1, values, dones, final_values, next_value, next_done, env)
                 num += lam ** (k - 1) * g
                 den += lam ** (k - 1)
             adv[t, env] = num / den - float(values[t, env])

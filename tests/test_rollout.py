@@ -39,8 +39,11 @@ class ScriptedEnvs:
         obs = self.obs(torch.where(ended, 0.0, action_sum))
         info = {}
         if ended.any():
-            info = dict(final_observation=final_obs, _final_info=ended,
-                        final_info=dict(episode=dict(success_once=torch.zeros(4, dtype=torch.bool))))
+            info = dict(
+                final_observation=final_obs,
+                _final_info=ended,
+                final_info=dict(episode=dict(success_once=torch.zeros(4, dtype=torch.bool))),
+            )
         return obs, action_sum, torch.zeros(4, dtype=torch.bool), ended, info
 
 

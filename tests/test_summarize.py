@@ -6,9 +6,8 @@ from __future__ import annotations
 import math
 import sys
 
-from torch.utils.tensorboard import SummaryWriter
-
 from conftest import REPO
+from torch.utils.tensorboard import SummaryWriter
 
 sys.path.insert(0, str(REPO / "benchmarks"))
 import summarize  # noqa: E402
@@ -26,8 +25,10 @@ def write_run(run_dir, evals):
 
 
 def test_threshold_hold_and_success_at_end(tmp_path):
-    write_run(tmp_path, [(0, 0, 0.12, 0.0), (5, 200, 0.5, 0.25), (10, 400, 1.0, 0.75), (15, 600, 0.75, 0.5),
-                         (20, 800, 1.0, 1.0)])
+    write_run(
+        tmp_path,
+        [(0, 0, 0.12, 0.0), (5, 200, 0.5, 0.25), (10, 400, 1.0, 0.75), (15, 600, 0.75, 0.5), (20, 800, 1.0, 1.0)],
+    )
     s = summarize.summarize(tmp_path, threshold=0.9)
     assert (s["steps_to_threshold"], s["minutes_to_threshold"], s["at_end_at_threshold"]) == (400, 10.0, 0.75)
     assert s["evals_after"] == [0.75, 1.0] and s["mean_after"] == 0.875 and s["at_end_after"] == 0.75
@@ -51,11 +52,16 @@ def test_a_missing_run_directory_is_one_line(tmp_path):
     import subprocess
 
     write_run(tmp_path / "real", [(0, 0, 0.5, 0.25)])
-    result = subprocess.run([sys.executable, str(REPO / "benchmarks" / "summarize.py"), str(tmp_path / "real"),
-                             str(tmp_path / "gone")], capture_output=True, text=True, timeout=60)
+    result = subprocess.run(
+        [sys.executable, str(REPO / "benchmarks" / "summarize.py"), str(tmp_path / "real"), str(tmp_path / "gone")],
+        capture_output=True,
+        text=True,
+        timeout=60,
+    )
     assert result.returncode == 1 and result.stdout == ""
-    assert result.stderr.strip() == (f"error: no run directory {tmp_path / 'gone'}; pass runs/<run_name> folders of "
-                                     "ppo.py runs"), result.stderr
+    assert result.stderr.strip() == (
+        f"error: no run directory {tmp_path / 'gone'}; pass runs/<run_name> folders of ppo.py runs"
+    ), result.stderr
 
 
 def test_a_task_without_a_success_test_is_summarised_by_its_return(tmp_path):

@@ -17,12 +17,29 @@ from pathlib import Path
 
 import pytest
 import torch
-
-import ppo
 from conftest import PPO_PATH, REPO, assert_user_error, read_scalars, run_dirs, run_ppo, single_run_dir
 
-SHORT = ["--sim-backend", "cpu", "--num-envs", "2", "--env-workers", "2", "--num-steps", "20", "--total-timesteps",
-         "40", "--num-minibatches", "2", "--num-eval-envs", "2", "--eval-freq", "1", "--no-capture-video"]
+import ppo
+
+SHORT = [
+    "--sim-backend",
+    "cpu",
+    "--num-envs",
+    "2",
+    "--env-workers",
+    "2",
+    "--num-steps",
+    "20",
+    "--total-timesteps",
+    "40",
+    "--num-minibatches",
+    "2",
+    "--num-eval-envs",
+    "2",
+    "--eval-freq",
+    "1",
+    "--no-capture-video",
+]
 
 
 @pytest.fixture(scope="module")
@@ -30,13 +47,16 @@ def registered():
     import mani_skill.envs  # noqa: F401  (registers the tasks)
 
 
-@pytest.mark.parametrize("env_id, given, expected, said", [
-    ("PushT-v1", None, 100, None),  # its horizon
-    ("PushCube-v1", None, 50, None),
-    ("Empty-v1", None, 1000, "note: evaluations stop at 1000 steps, not Empty-v1's 200000"),  # the cap, said
-    ("PushT-v1", 30, 30, "WARNING: --num-eval-steps 30 is below PushT-v1's max episode steps (100)"),
-    ("PushT-v1", 150, 150, None),  # a given value wins
-])
+@pytest.mark.parametrize(
+    "env_id, given, expected, said",
+    [
+        ("PushT-v1", None, 100, None),  # its horizon
+        ("PushCube-v1", None, 50, None),
+        ("Empty-v1", None, 1000, "note: evaluations stop at 1000 steps, not Empty-v1's 200000"),  # the cap, said
+        ("PushT-v1", 30, 30, "WARNING: --num-eval-steps 30 is below PushT-v1's max episode steps (100)"),
+        ("PushT-v1", 150, 150, None),  # a given value wins
+    ],
+)
 def test_eval_steps_default_to_the_tasks_whole_episode(registered, capsys, env_id, given, expected, said):
     args = ppo.Args(env_id=env_id, num_eval_steps=given)
     ppo.check_task(args)
@@ -72,8 +92,21 @@ def two_robots(tmp_path_factory):
     cwd = tmp_path_factory.mktemp("two_robots")
     trained = run_ppo(["--env-id", "TwoRobotPickCube-v1", *SHORT, "--exp-name", "two"], cwd, timeout=300)
     assert trained.returncode == 0, trained.describe()
-    evaluated = run_ppo(["--env-id", "TwoRobotPickCube-v1", "--sim-backend", "cpu", "--num-eval-envs", "2",
-                         "--evaluate", "--checkpoint", "runs/two/final_ckpt.pt"], cwd, timeout=300)
+    evaluated = run_ppo(
+        [
+            "--env-id",
+            "TwoRobotPickCube-v1",
+            "--sim-backend",
+            "cpu",
+            "--num-eval-envs",
+            "2",
+            "--evaluate",
+            "--checkpoint",
+            "runs/two/final_ckpt.pt",
+        ],
+        cwd,
+        timeout=300,
+    )
     assert evaluated.returncode == 0, evaluated.describe()
     return cwd / "runs" / "two"
 
@@ -145,14 +178,24 @@ def stand_in_asset(cwd: Path) -> Path:
     return script
 
 
-@pytest.mark.parametrize("env_id, envs, asset_id", [
-    ("PickSingleYCB-v1", ["--num-envs", "2", "--env-workers", "2"], "ycb"),  # the task's objects, in CPU env workers
-    ("PickCubeWidowXAI-v1", ["--num-envs", "1"], "widowxai"),  # its robot (passed up by its __init__), one env
-])
+@pytest.mark.parametrize(
+    "env_id, envs, asset_id",
+    [
+        (
+            "PickSingleYCB-v1",
+            ["--num-envs", "2", "--env-workers", "2"],
+            "ycb",
+        ),  # the task's objects, in CPU env workers
+        ("PickCubeWidowXAI-v1", ["--num-envs", "1"], "widowxai"),  # its robot (passed up by its __init__), one env
+    ],
+)
 def test_missing_assets_are_one_line_with_no_terminal(offline, env_id, envs, asset_id):
     result = run_ppo(["--env-id", env_id, *SHORT, *envs], offline / "run", timeout=120)
-    last = assert_user_error(result, f"{env_id} needs assets that are not downloaded ({asset_id}); fetch them with "
-                                     f"`python -m mani_skill.utils.download_asset {asset_id}`")
+    last = assert_user_error(
+        result,
+        f"{env_id} needs assets that are not downloaded ({asset_id}); fetch them with "
+        f"`python -m mani_skill.utils.download_asset {asset_id}`",
+    )
     assert result.stderr.strip() == last, result.describe()
     assert "(y|n)" not in result.stdout + result.stderr and "env worker" not in result.stdout + result.stderr
     assert not run_dirs(offline / "run")  # nothing written
@@ -187,8 +230,10 @@ def test_at_a_terminal_no_is_one_line_and_a_non_zero_exit(offline):
     code, out = at_a_terminal([str(PPO_PATH), "--env-id", "PickSingleYCB-v1", *SHORT], offline, "n")
     assert code == 1, out
     assert out.count("(y|n)") == 1 and "PickSingleYCB-v1 needs assets that are not downloaded (ycb). Download" in out
-    assert out.strip().splitlines()[-1] == ("error: PickSingleYCB-v1 needs assets that are not downloaded (ycb); fetch "
-                                            "them with `python -m mani_skill.utils.download_asset ycb`"), out
+    assert out.strip().splitlines()[-1] == (
+        "error: PickSingleYCB-v1 needs assets that are not downloaded (ycb); fetch "
+        "them with `python -m mani_skill.utils.download_asset ycb`"
+    ), out
     assert "Traceback" not in out and "env worker" not in out
 
 
@@ -206,6 +251,9 @@ def test_a_skipped_prompt_downloads_once_in_the_trainer_not_in_each_worker(offli
     assert result.returncode == 0, result.describe()
     assert result.stdout.count("Downloading file://") == 1, result.describe()
     offline_run = run_ppo(["--env-id", "PickSingleYCB-v1", *SHORT], offline / "ycb", timeout=120)
-    assert_user_error(offline_run, "PickSingleYCB-v1 needs assets that are not downloaded (ycb), and downloading them "
-                                   "failed (URLError: ", "fetch them with `python -m mani_skill.utils.download_asset ycb`")
+    assert_user_error(
+        offline_run,
+        "PickSingleYCB-v1 needs assets that are not downloaded (ycb), and downloading them failed (URLError: ",
+        "fetch them with `python -m mani_skill.utils.download_asset ycb`",
+    )
     assert offline_run.stdout.count("Downloading https://") == 1 and "env worker" not in offline_run.stderr

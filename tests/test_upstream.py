@@ -10,13 +10,30 @@ import shutil
 import h5py
 import pytest
 import torch
-
 from conftest import assert_user_error, read_scalars, run_ppo
 
 # one in-process env (the cheapest start-up), 3 iterations of 50 steps, a checkpoint at each
-TINY = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--num-envs", "1", "--num-steps", "50",
-        "--num-minibatches", "2", "--update-epochs", "2", "--num-eval-envs", "1", "--eval-freq", "1",
-        "--no-capture-video", "--seed", "2"]
+TINY = [
+    "--env-id",
+    "PushCube-v1",
+    "--sim-backend",
+    "cpu",
+    "--num-envs",
+    "1",
+    "--num-steps",
+    "50",
+    "--num-minibatches",
+    "2",
+    "--update-epochs",
+    "2",
+    "--num-eval-envs",
+    "1",
+    "--eval-freq",
+    "1",
+    "--no-capture-video",
+    "--seed",
+    "2",
+]
 LR = 3e-4
 
 
@@ -42,8 +59,7 @@ def test_exp_name_of_an_existing_run_is_refused(annealed, tmp_path):
     shutil.copytree(annealed[0] / "runs", cwd / "runs")
     before = {p.name: p.stat().st_mtime_ns for p in (cwd / "runs" / "annealed").iterdir()}
     result = run_ppo(TINY + ["--total-timesteps", "50", "--exp-name", "annealed"], cwd, timeout=120)
-    assert_user_error(result, "runs/annealed already holds a run", "--resume runs/annealed/final_ckpt.pt",
-                      "--exp-name")
+    assert_user_error(result, "runs/annealed already holds a run", "--resume runs/annealed/final_ckpt.pt", "--exp-name")
     assert {p.name: p.stat().st_mtime_ns for p in (cwd / "runs" / "annealed").iterdir()} == before
 
 
@@ -61,8 +77,9 @@ def test_exp_name_of_a_directory_with_only_tensorboard_logs_is_refused(annealed,
 def from_checkpoint(annealed):
     """A new run (without --anneal-lr) from the annealed run's final checkpoint."""
     cwd, run_dir = annealed
-    result = run_ppo(TINY + ["--total-timesteps", "100", "--exp-name", "fresh", "--checkpoint",
-                             str(run_dir / "final_ckpt.pt")], cwd)
+    result = run_ppo(
+        TINY + ["--total-timesteps", "100", "--exp-name", "fresh", "--checkpoint", str(run_dir / "final_ckpt.pt")], cwd
+    )
     assert result.returncode == 0, result.describe()
     return cwd / "runs" / "fresh"
 
@@ -133,8 +150,9 @@ def test_evaluate_again_keeps_the_earlier_trajectory(evaluated):
     cwd, out, _ = evaluated
     before = (out / "trajectory.h5").stat().st_mtime_ns
     result = run_ppo(EVAL + ["--checkpoint", "runs/annealed/final_ckpt.pt"], cwd, timeout=120)
-    assert_user_error(result, "test_videos/trajectory.h5 holds the trajectories of an earlier evaluation",
-                      "--no-save-trajectory")
+    assert_user_error(
+        result, "test_videos/trajectory.h5 holds the trajectories of an earlier evaluation", "--no-save-trajectory"
+    )
     assert (out / "trajectory.h5").stat().st_mtime_ns == before
 
 
@@ -185,6 +203,8 @@ def test_the_refusal_does_not_depend_on_torchs_wording(monkeypatch, capsys, tmp_
     with pytest.raises(SystemExit):
         ppo.load_checkpoint(str(path))
     err = capsys.readouterr().err
-    assert err.startswith(f"error: checkpoint {path} holds pickled Python objects (posix.system), not only tensors; "
-                          "ppo.py loads weights only"), err
+    assert err.startswith(
+        f"error: checkpoint {path} holds pickled Python objects (posix.system), not only tensors; "
+        "ppo.py loads weights only"
+    ), err
     assert len(err.splitlines()) == 1 and "weights_only" not in err and "Ladeversuch" not in err

@@ -11,7 +11,6 @@ import signal
 import time
 
 import pytest
-
 from conftest import (
     BATCH,
     LONG_ARGS,
@@ -133,7 +132,6 @@ def test_a_signal_delivered_twice_at_once_asks_for_one_stop_and_a_later_one_stop
     assert capsys.readouterr().out.count("SIGINT: stopping after this iteration") == 1
 
 
-
 # ---------------------------------------------------------------------------------------------- env workers
 def signal_env_worker(cwd, args, index: int, sig):
     """Sends `sig` to env worker `index` once iteration 2 has begun; returns (Stopped, the worker's pid, seconds from
@@ -172,8 +170,9 @@ def test_killed_env_worker_exits_promptly_without_survivors(killed_worker):
 
 @pytest.fixture(scope="module")
 def hung_worker(tmp_path_factory):
-    return signal_env_worker(tmp_path_factory.mktemp("hung_worker"), LONG_ARGS + ["--env-worker-timeout", "5"], 0,
-                             signal.SIGSTOP)
+    return signal_env_worker(
+        tmp_path_factory.mktemp("hung_worker"), LONG_ARGS + ["--env-worker-timeout", "5"], 0, signal.SIGSTOP
+    )
 
 
 def test_hung_env_worker_times_out_with_a_checkpoint(hung_worker):
@@ -207,5 +206,3 @@ def test_an_eval_worker_that_dies_between_evaluations_stops_the_run_within_an_it
     assert stopped.exit_time - victim["time"] < 20, "more than an iteration (~1 s) and the checkpoint"
     assert stopped.last_ckpt["iteration"] == stopped.completed >= 2
     assert stopped.survivors == []
-
-
