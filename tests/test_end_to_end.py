@@ -52,12 +52,24 @@ def test_tensorboard_holds_the_metrics(trained):
     assert all(0 < v <= 50 for _, v in scalars["eval/episode_len"])
 
 
-def test_time_split_is_consistent(trained):
-    """The time each rollout spent stepping the envs is positive and no larger than the rollout."""
+def test_time_tags_are_upstreams_and_add_up(trained):
+    """Upstream's time/ tags, under its names: each iteration's rollout and update seconds, the rollout's steps per
+    second, and their running totals; each evaluation's seconds."""
     scalars = read_scalars(trained.run_dir)
-    rollout, stepping = scalars["time/rollout_time"], scalars["time/env_step_time"]
-    assert [s for s, _ in rollout] == [s for s, _ in stepping] and len(stepping) == 2
-    assert all(0 < t_step <= t_rollout for (_, t_rollout), (_, t_step) in zip(rollout, stepping, strict=True))
+    batch = int(trained.args[trained.args.index("--num-envs") + 1]) * 50
+    every = ["step", "rollout_time", "update_time", "rollout_fps", "total_rollout_time", "total_update_time"]
+    for tag in every + ["total_rollout+update_time"]:
+        assert [s for s, _ in scalars[f"time/{tag}"]] == [batch, 2 * batch], tag
+    time = {tag: [v for _, v in scalars[f"time/{tag}"]] for tag in every + ["total_rollout+update_time"]}
+    assert time["step"] == [batch, 2 * batch]
+    assert all(t > 0 for t in time["rollout_time"] + time["update_time"])
+    assert time["rollout_fps"] == pytest.approx([batch / t for t in time["rollout_time"]], rel=1e-5)
+    for k in ("rollout_time", "update_time"):
+        assert time[f"total_{k}"] == pytest.approx([time[k][0], time[k][0] + time[k][1]], rel=1e-5), k
+    both = [r + u for r, u in zip(time["total_rollout_time"], time["total_update_time"], strict=True)]
+    assert time["total_rollout+update_time"] == pytest.approx(both, rel=1e-5)
+    assert [s for s, _ in scalars["time/eval_time"]] == [0, batch, 2 * batch]
+    assert all(v > 0 for _, v in scalars["time/eval_time"])
 
 
 def test_no_gymnasium_mask_keys_logged_as_metrics(trained_multi):

@@ -70,7 +70,7 @@ def first_episode(env_workers: int):
             agent.actor_mean[-1].weight.zero_()
             agent.actor_mean[-1].bias.copy_(torch.linspace(-0.8, 0.8, envs.single_action_space.shape[0]))
         buf = ppo.Rollout.empty(50, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu")
-        _, next_done, _, _ = envs.rollout(agent, buf, envs.reset(seed=11), torch.zeros(4), args)
+        _, next_done, _ = envs.rollout(agent, buf, envs.reset(seed=11), torch.zeros(4), args)
         return buf, next_done, envs.single_observation_space
     finally:
         envs.close()
@@ -226,12 +226,12 @@ def test_worker_rollouts_hold_the_trainers_policy_and_their_envs_in_place(worker
 
 def test_worker_rollouts_bootstrap_every_episode_end_and_count_it(worker_rollouts):
     buf = worker_rollouts.first.buf
-    next_obs, next_done, stats, step_time = worker_rollouts.first.out
+    next_obs, next_done, stats = worker_rollouts.first.out
     ends = torch.cat([buf.dones[1:], next_done[None]])  # ends[t]: an episode ended at step t
     assert ends[49].all() and ends.sum() >= 4
     assert torch.equal(buf.final_values != 0, ends.bool())  # bootstrap_at_done="always"
     assert int(stats.count) == int(ends.sum()) and 0 <= stats.means()["success_once"] <= 1
-    assert next_obs.shape == buf.obs.shape[1:] and step_time > 0
+    assert next_obs.shape == buf.obs.shape[1:]
 
 
 def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):

@@ -73,9 +73,9 @@ def test_rewards_observations_and_episode_starts_line_up_per_step(rollout):
             # the observation that goes on shows the previous action of the same env, unless an episode began
             expected = 0.0 if steps_in == 0 else float(clamped[t - 1, env].sum())
             assert float(buf.obs[t, env, 2]) == pytest.approx(expected)
-    next_obs, next_done, stats, step_time = rollout.out
+    next_obs, next_done, stats = rollout.out
     assert torch.equal(next_obs[:, 1], torch.tensor([7 % 3, 7 % 3, 7 % 5, 7 % 5], dtype=torch.float32))
-    assert step_time > 0 and int(stats.count) == 2 * (7 // 3) + 2 * (7 // 5)
+    assert int(stats.count) == 2 * (7 // 3) + 2 * (7 // 5)
 
 
 def test_values_and_log_probabilities_are_the_policys_on_the_stored_steps(rollout):
