@@ -153,6 +153,7 @@ def test_no_vulkan_device(tmp_path):
     assert not list(tmp_path.rglob("*.pt"))
 
 
+@pytest.mark.slow
 def test_runs_being_a_file_fails_fast(tmp_path):
     (tmp_path / "runs").write_text("not a directory")
     result = run_ppo(
@@ -186,6 +187,7 @@ def test_checkpoint_garbage_bytes(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("flag, fraction", [("--checkpoint", 0.5), ("--checkpoint", 0.05), ("--resume", 0.5)])
 def test_checkpoint_truncated(tmp_path, trained_multi, flag, fraction):
     """Cut in its data or in its header; --checkpoint's file is read after the task's checks (for --evaluate as for
@@ -208,6 +210,7 @@ def test_checkpoint_holding_a_non_dict(tmp_path):
     assert_user_error(result, str(path), "Tensor", "not a ppo.py checkpoint")
 
 
+@pytest.mark.slow
 def test_checkpoint_for_another_task_on_evaluate(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)
     args = [a if a != "PushCube-v1" else "PickCube-v1" for a in TINY]
@@ -216,6 +219,7 @@ def test_checkpoint_for_another_task_on_evaluate(tmp_path, trained_multi):
     assert not ckpt.with_suffix(".eval.json").exists()
 
 
+@pytest.mark.slow
 def test_checkpoint_for_another_action_dim_on_train(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)
     result = run_ppo(
@@ -239,6 +243,7 @@ def test_checkpoint_for_another_action_dim_on_train(tmp_path, trained_multi):
     assert [p.name for p in tmp_path.rglob("*.pt")] == ["final_ckpt.pt"]  # only the given one
 
 
+@pytest.mark.slow
 def test_bare_state_dict_of_other_shapes(tmp_path, trained_multi):
     """An upstream-style bare agent state_dict has no recorded shapes: load_state_dict itself must fail cleanly."""
     import torch
@@ -258,6 +263,7 @@ def test_resume_missing_checkpoint_fails_before_maniskill(tmp_path):
     assert not (tmp_path / "runs").exists()
 
 
+@pytest.mark.slow
 def test_resume_does_not_combine_with_evaluate(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)
     result = run_ppo(["--resume", str(ckpt), "--evaluate"], tmp_path, timeout=120, python_flags=("-X", "importtime"))
@@ -265,6 +271,7 @@ def test_resume_does_not_combine_with_evaluate(tmp_path, trained_multi):
     assert not {m for m in imported_modules(result.stderr) if m.startswith(("mani_skill", "sapien"))}
 
 
+@pytest.mark.slow
 def test_resume_from_a_bare_state_dict(tmp_path, trained_multi):
     import torch
 
@@ -274,6 +281,7 @@ def test_resume_from_a_bare_state_dict(tmp_path, trained_multi):
     assert_user_error(result, str(bare), "no training state", "--checkpoint")
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_asks_for_more_timesteps_before_maniskill(tmp_path, trained_multi):
     ckpt = copy_checkpoint(trained_multi, tmp_path)  # 2 of 2 iterations done
     result = run_ppo(["--resume", str(ckpt)], tmp_path, timeout=120, python_flags=("-X", "importtime"))

@@ -38,6 +38,7 @@ def raw_steps(run_dir, tag: str) -> list[int]:
 
 
 # ---------------------------------------------------------------------------------------------- resume after a stop
+@pytest.mark.slow
 def test_resume_continues_in_the_same_run_directory(interrupted_b, resumed_b):
     result, _ = resumed_b
     assert "Traceback" not in result.stderr, result.describe()
@@ -51,6 +52,7 @@ def test_resume_continues_in_the_same_run_directory(interrupted_b, resumed_b):
     assert not list(interrupted_b.run_dir.glob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_resume_continues_the_optimizer(interrupted_b, resumed_b):
     last = interrupted_b.last_ckpt
     final = torch.load(interrupted_b.run_dir / "final_ckpt.pt", weights_only=True)
@@ -61,6 +63,7 @@ def test_resume_continues_the_optimizer(interrupted_b, resumed_b):
     assert not torch.equal(final["agent"]["critic.0.weight"], last["agent"]["critic.0.weight"])
 
 
+@pytest.mark.slow
 def test_interrupted_run_matches_the_uninterrupted_one_up_to_the_interruption(run_a, interrupted_b):
     """Same seed, CPU: B's state after k iterations equals A's (A's ckpt_<k+1>.pt holds k completed iterations)."""
     k = interrupted_b.completed
@@ -75,6 +78,7 @@ def test_interrupted_run_matches_the_uninterrupted_one_up_to_the_interruption(ru
         assert_same_tensors(state, b_ckpt["optimizer"]["state"][i])
 
 
+@pytest.mark.slow
 def test_checkpoint_holds_the_rng_states(interrupted_b):
     rng = interrupted_b.last_ckpt["rng"]
     assert {"torch", "numpy", "python"} <= set(rng)
@@ -104,6 +108,7 @@ def test_resume_restores_the_cuda_rng_states_of_the_gpus_still_visible(monkeypat
     assert torch.equal(torch.get_rng_state(), state["torch"])
 
 
+@pytest.mark.slow
 def test_resumed_tensorboard_curves_have_no_duplicate_steps(interrupted_b, resumed_b):
     _, events_before = resumed_b
     files = sorted(interrupted_b.run_dir.glob("events.out.tfevents.*"))
@@ -120,6 +125,7 @@ def test_resumed_tensorboard_curves_have_no_duplicate_steps(interrupted_b, resum
     assert eval_steps == [0, 100, 200, 300, 400]  # before each iteration (--eval-freq 1) and the final one
 
 
+@pytest.mark.slow
 def test_resumed_run_continues_the_lr_and_pull_schedules(run_a, interrupted_b, resumed_b):
     a, b = read_scalars(run_a[1]), read_scalars(interrupted_b.run_dir)
     assert b["charts/learning_rate"] == a["charts/learning_rate"]  # exact: the annealed LR depends only on the step
@@ -128,6 +134,7 @@ def test_resumed_run_continues_the_lr_and_pull_schedules(run_a, interrupted_b, r
     assert [v for _, v in a["charts/mean_l2_coef"]] == pytest.approx([0.01 + 0.01 * i for i in range(4)], rel=1e-6)
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_with_a_larger_total_continues_it(extended_then_sigterm, run_a):
     stopped = extended_then_sigterm
     out = stopped.result.stdout
@@ -146,6 +153,7 @@ def test_resume_of_a_finished_run_with_a_larger_total_continues_it(extended_then
     assert raw_steps(stopped.run_dir, "losses/value_loss") == value_loss
 
 
+@pytest.mark.slow
 def test_resume_of_a_finished_run_logs_each_eval_step_once(extended_then_sigterm):
     # final_ckpt.pt was written right after the evaluation at step 400, so the resumed run does not repeat it, and
     # evaluates again at every iteration after (--eval-freq 1): at least at step 500, iteration 6's start
@@ -175,6 +183,7 @@ def resized(request, tmp_path_factory, run_a):
     return SimpleNamespace(result=result, run_dir=run_dir, before=before, batch=50 * num_envs, total=total)
 
 
+@pytest.mark.slow
 def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would(resized):
     lines = [m.groups() for m in ITER_LINE.finditer(resized.result.stdout)]
     steps = list(range(400 + resized.batch, resized.total + 1, resized.batch))
@@ -197,6 +206,7 @@ def test_resume_with_another_batch_size_trains_to_the_total_as_a_fresh_run_would
             assert re.search(r"ETA 0:00:\d\d$", line), line  # a minute at most: a few iterations of seconds
 
 
+@pytest.mark.slow
 def test_resume_with_another_batch_size_writes_new_checkpoints_only(resized):
     names = {p.name for p in resized.run_dir.glob("ckpt_*.pt")}
     last = 4 + (resized.total - 400) // resized.batch
@@ -208,6 +218,7 @@ def test_resume_with_another_batch_size_writes_new_checkpoints_only(resized):
 
 
 # ------------------------------------------------------------------------------------------------- atomic writes
+@pytest.mark.slow
 def test_no_tmp_files_remain(run_a, interrupted_b, resumed_b, extended_then_sigterm):
     for run_dir in (run_a[1], interrupted_b.run_dir, extended_then_sigterm.run_dir):
         assert list(run_dir.glob("*.pt")), run_dir

@@ -21,6 +21,8 @@ from conftest import PPO_PATH, read_scalars, run_ppo
 
 import ppo
 
+pytestmark = pytest.mark.slow  # every test starts a torchrun job
+
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
 
 

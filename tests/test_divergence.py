@@ -5,8 +5,11 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import pytest
 import torch
 from conftest import BASE, Result, run_ppo, single_run_dir
+
+pytestmark = pytest.mark.slow  # a real training run
 
 
 def assert_diverged_cleanly(result: Result, run_dir: Path, what: str):

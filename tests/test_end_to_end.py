@@ -10,6 +10,8 @@ import pytest
 import torch
 from conftest import MULTI, _train, assert_user_error, read_scalars, run_ppo
 
+pytestmark = pytest.mark.slow  # every test looks at a real training run
+
 REQUIRED_TAGS = [
     "eval/success_once",
     "eval/return",

@@ -76,6 +76,7 @@ def first_episode(env_workers: int):
         envs.close()
 
 
+@pytest.mark.slow
 def test_batched_env_workers_match_one_process_per_env():
     """The whole first episode (PushCube-v1's 50 steps, ending in truncation) is identical whether 4 envs run in 4
     processes or 2 processes of 2: observations, rewards and episode ends. (The next episodes' initial states are not:
@@ -204,6 +205,7 @@ def worker_rollouts():
     return SimpleNamespace(agent=agent, first=first, again=again, other=other, replayed=replayed)
 
 
+@pytest.mark.slow
 def test_worker_rollouts_hold_the_trainers_policy_and_their_envs_in_place(worker_rollouts):
     first, agent = worker_rollouts.first, worker_rollouts.agent
     buf = first.buf
@@ -224,6 +226,7 @@ def test_worker_rollouts_hold_the_trainers_policy_and_their_envs_in_place(worker
                 assert torch.equal(buf.obs[t + 1, env], obs[env]), (t, env)
 
 
+@pytest.mark.slow
 def test_worker_rollouts_bootstrap_every_episode_end_and_count_it(worker_rollouts):
     buf = worker_rollouts.first.buf
     next_obs, next_done, stats = worker_rollouts.first.out
@@ -234,6 +237,7 @@ def test_worker_rollouts_bootstrap_every_episode_end_and_count_it(worker_rollout
     assert next_obs.shape == buf.obs.shape[1:]
 
 
+@pytest.mark.slow
 def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):
     first, again, other = worker_rollouts.first.buf, worker_rollouts.again.buf, worker_rollouts.other.buf
     assert torch.equal(first.actions, again.actions) and torch.equal(first.obs, again.obs)
@@ -241,6 +245,7 @@ def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):
     assert not torch.equal(first.actions, other.actions)
 
 
+@pytest.mark.slow
 def test_evaluation_in_the_workers_matches_the_same_envs_in_process():
     """evaluate() in 2 CPU workers (each evaluating its own envs with a copy of the policy) gives the metrics that
     evaluating the same 4 envs in this process gives, over every env's episode."""

@@ -65,6 +65,7 @@ def test_eval_steps_default_to_the_tasks_whole_episode(registered, capsys, env_i
     assert (said in out) if said else out == "", out
 
 
+@pytest.mark.slow
 def test_a_horizon_100_task_reaches_eval_metrics_with_the_defaults(tmp_path):
     result = run_ppo(["--env-id", "PushT-v1", *SHORT], tmp_path, timeout=300)
     assert result.returncode == 0, result.describe()
@@ -76,6 +77,7 @@ def test_a_horizon_100_task_reaches_eval_metrics_with_the_defaults(tmp_path):
     assert "eval success_once nan" not in result.stdout.split("\n", 2)[-1]
 
 
+@pytest.mark.slow
 def test_a_task_without_a_success_criterion_shows_its_eval_return(tmp_path):
     result = run_ppo(["--env-id", "MS-CartpoleBalance-v1", *SHORT, "--num-eval-envs", "1"], tmp_path, timeout=300)
     assert result.returncode == 0, result.describe()
@@ -111,12 +113,14 @@ def two_robots(tmp_path_factory):
     return cwd / "runs" / "two"
 
 
+@pytest.mark.slow
 def test_a_two_robot_task_trains_on_cpu_env_workers(two_robots):
     ckpt = torch.load(two_robots / "final_ckpt.pt", weights_only=True)
     assert ckpt["act_shape"] == [16] and ckpt["global_step"] == 40  # the two arms' actions as one flat vector
     assert ckpt["agent"]["actor_logstd"].shape == (1, 16)
 
 
+@pytest.mark.slow
 def test_a_two_robot_checkpoint_evaluates_with_its_trajectory(two_robots):
     import h5py
 
@@ -126,6 +130,7 @@ def test_a_two_robot_checkpoint_evaluates_with_its_trajectory(two_robots):
         assert f["traj_0"]["actions"].shape == (100, 16)  # the two arms' actions as the policy gives them
 
 
+@pytest.mark.slow
 def test_a_long_evaluation_gets_a_longer_hung_worker_check():
     """--env-worker-timeout is for one answer of a rollout's size; an evaluation of 300 steps waits 3 times as long
     (a 1,000-step evaluation recording video on CPU takes minutes)."""
@@ -178,6 +183,7 @@ def stand_in_asset(cwd: Path) -> Path:
     return script
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize(
     "env_id, envs, asset_id",
     [
@@ -226,6 +232,7 @@ def at_a_terminal(argv: list[str], cwd: Path, answer: str, timeout: float = 240)
     return os.waitstatus_to_exitcode(os.waitpid(pid, 0)[1]), out.decode(errors="replace").replace("\r\n", "\n")
 
 
+@pytest.mark.slow
 def test_at_a_terminal_no_is_one_line_and_a_non_zero_exit(offline):
     code, out = at_a_terminal([str(PPO_PATH), "--env-id", "PickSingleYCB-v1", *SHORT], offline, "n")
     assert code == 1, out
@@ -237,6 +244,7 @@ def test_at_a_terminal_no_is_one_line_and_a_non_zero_exit(offline):
     assert "Traceback" not in out and "env worker" not in out
 
 
+@pytest.mark.slow
 def test_at_a_terminal_yes_downloads_once_in_the_trainer_then_trains(offline):
     code, out = at_a_terminal([str(stand_in_asset(offline)), "--env-id", "PushCube-v1", *SHORT], offline, "y")
     assert code == 0, out
@@ -245,6 +253,7 @@ def test_at_a_terminal_yes_downloads_once_in_the_trainer_then_trains(offline):
     assert out.strip().splitlines()[-1].startswith("done: 40 steps in"), out
 
 
+@pytest.mark.slow
 def test_a_skipped_prompt_downloads_once_in_the_trainer_not_in_each_worker(offline, monkeypatch):
     monkeypatch.setenv("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     result = run_ppo(["--env-id", "PushCube-v1", *SHORT], offline, timeout=240, script=stand_in_asset(offline))

@@ -47,6 +47,7 @@ def annealed(tmp_path_factory):
 
 
 # ---------------------------------------------------------------------------------------------------- 1. --exp-name
+@pytest.mark.slow
 def test_exp_name_is_the_run_directory(annealed):
     cwd, run_dir = annealed
     assert sorted(p.name for p in (cwd / "runs").iterdir()) == ["annealed"]
@@ -54,6 +55,7 @@ def test_exp_name_is_the_run_directory(annealed):
     assert list(run_dir.glob("events.out.tfevents.*"))
 
 
+@pytest.mark.slow
 def test_exp_name_of_an_existing_run_is_refused(annealed, tmp_path):
     cwd = tmp_path / "again"
     shutil.copytree(annealed[0] / "runs", cwd / "runs")
@@ -63,6 +65,7 @@ def test_exp_name_of_an_existing_run_is_refused(annealed, tmp_path):
     assert {p.name: p.stat().st_mtime_ns for p in (cwd / "runs" / "annealed").iterdir()} == before
 
 
+@pytest.mark.slow
 def test_exp_name_of_a_directory_with_only_tensorboard_logs_is_refused(annealed, tmp_path):
     (tmp_path / "runs" / "logs").mkdir(parents=True)
     events = next(annealed[1].glob("events.out.tfevents.*"))
@@ -84,6 +87,7 @@ def from_checkpoint(annealed):
     return cwd / "runs" / "fresh"
 
 
+@pytest.mark.slow
 def test_checkpoint_starts_a_new_run_with_a_fresh_optimizer(annealed, from_checkpoint):
     saved = torch.load(annealed[1] / "final_ckpt.pt", weights_only=True)
     assert saved["optimizer"]["param_groups"][0]["lr"] == pytest.approx(LR / 3)  # what used to leak into new runs
@@ -94,11 +98,13 @@ def test_checkpoint_starts_a_new_run_with_a_fresh_optimizer(annealed, from_check
     assert first["global_step"] == 0 and first["iteration"] == 0
 
 
+@pytest.mark.slow
 def test_checkpoint_trains_at_the_given_learning_rate(from_checkpoint):
     assert [v for _, v in read_scalars(from_checkpoint)["charts/learning_rate"]] == pytest.approx([LR, LR])
 
 
 # --------------------------------------------------------------------------------------- 4. --resume --learning-rate
+@pytest.mark.slow
 def test_resume_trains_at_a_new_learning_rate(annealed, tmp_path):
     shutil.copytree(annealed[0] / "runs" / "annealed", tmp_path / "runs" / "annealed")
     result = run_ppo(["--resume", "runs/annealed/ckpt_2.pt", "--no-anneal-lr", "--learning-rate", "1e-4"], tmp_path)
@@ -124,6 +130,7 @@ def evaluated(annealed, tmp_path_factory):
     return cwd, ckpt.parent / "test_videos", json.loads(ckpt.with_suffix(".eval.json").read_text())
 
 
+@pytest.mark.slow
 def test_evaluate_saves_one_trajectory_that_maniskill_reads(evaluated):
     from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
     from mani_skill.utils.io_utils import load_json
@@ -146,6 +153,7 @@ def test_evaluate_saves_one_trajectory_that_maniskill_reads(evaluated):
     assert sum(returns) / 2 == pytest.approx(metrics["return"], rel=1e-5)  # the episodes that were evaluated
 
 
+@pytest.mark.slow
 def test_evaluate_again_keeps_the_earlier_trajectory(evaluated):
     cwd, out, _ = evaluated
     before = (out / "trajectory.h5").stat().st_mtime_ns
@@ -156,6 +164,7 @@ def test_evaluate_again_keeps_the_earlier_trajectory(evaluated):
     assert (out / "trajectory.h5").stat().st_mtime_ns == before
 
 
+@pytest.mark.slow
 def test_no_save_trajectory_saves_none(annealed, tmp_path):
     ckpt = tmp_path / "final_ckpt.pt"
     shutil.copy(annealed[1] / "final_ckpt.pt", ckpt)
@@ -175,6 +184,7 @@ def pickled_payloads():
     return {"posix.system": os.system, "fractions.Fraction": Fraction(1, 3)}
 
 
+@pytest.mark.slow
 @pytest.mark.parametrize("name", list(pickled_payloads()))
 def test_checkpoint_with_a_pickled_object_is_refused_without_advice_to_unpickle(annealed, tmp_path, name):
     ckpt = torch.load(annealed[1] / "final_ckpt.pt", weights_only=True)

@@ -24,6 +24,7 @@ from conftest import (
 
 
 # -------------------------------------------------------------------------------------------------------- signals
+@pytest.mark.slow
 def test_sigint_to_the_process_group_stops_after_the_iteration(interrupted_b):
     assert_clean_stop(interrupted_b, 130, "stopped by SIGINT")
     assert "SIGINT: stopping after this iteration" in interrupted_b.result.stdout
@@ -35,10 +36,12 @@ def test_sigint_to_the_process_group_stops_after_the_iteration(interrupted_b):
     assert not (interrupted_b.run_dir / "final_ckpt.pt").exists()
 
 
+@pytest.mark.slow
 def test_sigint_leaves_no_env_worker_behind(interrupted_b):
     assert_no_survivors(interrupted_b)
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_main_process_stops_after_the_iteration(extended_then_sigterm):
     stopped = extended_then_sigterm
     assert_clean_stop(stopped, 143, "stopped by SIGTERM")
@@ -47,10 +50,12 @@ def test_sigterm_to_the_main_process_stops_after_the_iteration(extended_then_sig
     assert stopped.last_ckpt["global_step"] == stopped.completed * BATCH
 
 
+@pytest.mark.slow
 def test_sigterm_leaves_no_env_worker_behind(extended_then_sigterm):
     assert_no_survivors(extended_then_sigterm)
 
 
+@pytest.mark.slow
 def test_sigterm_to_the_process_group_stops_after_the_iteration(tmp_path):
     """SIGTERM to every process of the run, as Slurm sends at preemption and `timeout` does: the env workers ignore it
     (the trainer stops them), so the iteration in flight completes and is saved, and nothing outlives the run."""
@@ -67,6 +72,7 @@ def test_sigterm_to_the_process_group_stops_after_the_iteration(tmp_path):
     assert_no_survivors(stopped)
 
 
+@pytest.mark.slow
 def test_ctrl_c_during_the_checks_before_the_envs_stops_cleanly(tmp_path):
     """Ctrl-C while check_task imports ManiSkill (SAPIEN's library is loading) or check_vulkan probes the device."""
     live = LiveRun(LONG_ARGS, tmp_path)
@@ -86,6 +92,7 @@ def test_ctrl_c_during_the_checks_before_the_envs_stops_cleanly(tmp_path):
         live.kill_all()
 
 
+@pytest.mark.slow
 def test_ctrl_c_while_the_env_workers_start_stops_the_run(tmp_path):
     live = LiveRun(LONG_ARGS, tmp_path)
     try:
@@ -154,6 +161,7 @@ def killed_worker(tmp_path_factory):
     return signal_env_worker(tmp_path_factory.mktemp("killed_worker"), LONG_ARGS, 1, signal.SIGKILL)
 
 
+@pytest.mark.slow
 def test_killed_env_worker_stops_with_a_checkpoint(killed_worker):
     stopped, pid, _ = killed_worker
     assert_clean_stop(stopped, 1, "CPU env worker", "died with exit code -9", f"(pid {pid})")
@@ -162,6 +170,7 @@ def test_killed_env_worker_stops_with_a_checkpoint(killed_worker):
     assert stopped.result.stderr.count("died with exit code") == 1
 
 
+@pytest.mark.slow
 def test_killed_env_worker_exits_promptly_without_survivors(killed_worker):
     stopped, _, seconds = killed_worker
     assert seconds < 30, f"{seconds:.0f}s from the worker's death to ppo.py's exit"
@@ -175,6 +184,7 @@ def hung_worker(tmp_path_factory):
     )
 
 
+@pytest.mark.slow
 def test_hung_env_worker_times_out_with_a_checkpoint(hung_worker):
     stopped, pid, _ = hung_worker
     assert_clean_stop(stopped, 1, f"CPU env worker 0 (pid {pid}) did not answer within 5s", "--env-worker-timeout")
@@ -182,12 +192,14 @@ def test_hung_env_worker_times_out_with_a_checkpoint(hung_worker):
     assert stopped.last_ckpt["global_step"] == stopped.completed * BATCH
 
 
+@pytest.mark.slow
 def test_hung_env_worker_exits_promptly_without_survivors(hung_worker):
     stopped, _, seconds = hung_worker
     assert 5 <= seconds < 40, f"{seconds:.0f}s from the worker's SIGSTOP to ppo.py's exit"
     assert_no_survivors(stopped)
 
 
+@pytest.mark.slow
 def test_an_eval_worker_that_dies_between_evaluations_stops_the_run_within_an_iteration(tmp_path):
     """The eval envs in 2 workers of their own, idle until the next evaluation (--eval-freq 1000): the OOM killer's
     SIGKILL to one is reported with the training workers' one line and last_ckpt.pt, not at the next evaluation."""

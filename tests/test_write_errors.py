@@ -7,6 +7,7 @@ from __future__ import annotations
 import subprocess
 import sys
 
+import pytest
 import torch
 from conftest import (
     BASE,
@@ -21,6 +22,8 @@ from conftest import (
     run_ppo,
     stopped_run,
 )
+
+pytestmark = pytest.mark.slow  # real training and evaluation runs
 
 
 def test_full_disk_at_a_checkpoint_stops_with_the_last_good_one(tmp_path):
