@@ -159,12 +159,6 @@ def trained_multi(tmp_path_factory) -> TrainedRun:
 
 
 @pytest.fixture(scope="session")
-def trained_multi_again(tmp_path_factory) -> TrainedRun:
-    """Exactly the same command as trained_multi, in another directory: for the determinism check."""
-    return _train(tmp_path_factory, "multi_again", MULTI)
-
-
-@pytest.fixture(scope="session")
 def trained_single_video(tmp_path_factory) -> TrainedRun:
     """num_envs 1 (in-process ManiSkillVectorEnv path) with evaluation videos."""
     return _train(tmp_path_factory, "single_video", ["--num-envs", "1", "--total-timesteps", "100", "--capture-video"])

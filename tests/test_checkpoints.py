@@ -65,7 +65,8 @@ def test_resume_continues_the_optimizer(interrupted_b, resumed_b):
 
 @pytest.mark.slow
 def test_interrupted_run_matches_the_uninterrupted_one_up_to_the_interruption(run_a, interrupted_b):
-    """Same seed, CPU: B's state after k iterations equals A's (A's ckpt_<k+1>.pt holds k completed iterations)."""
+    """Same seed, CPU, env workers: B's state after k iterations equals A's (A's ckpt_<k+1>.pt holds k completed
+    iterations), and so do the losses and returns B logged until then."""
     k = interrupted_b.completed
     a_ckpt = torch.load(run_a[1] / f"ckpt_{k + 1}.pt", weights_only=True)
     b_ckpt = interrupted_b.last_ckpt
@@ -76,6 +77,13 @@ def test_interrupted_run_matches_the_uninterrupted_one_up_to_the_interruption(ru
     assert adam_steps(a_ckpt) == adam_steps(b_ckpt)
     for i, state in a_ckpt["optimizer"]["state"].items():
         assert_same_tensors(state, b_ckpt["optimizer"]["state"][i])
+    a, b = read_scalars(run_a[1]), read_scalars(interrupted_b.run_dir)  # B's: maybe resumed since, after step k * BATCH
+    tags = [t for t in a if t.startswith("losses/")] + ["train/return", "eval/return"]
+    assert {"losses/value_loss", "losses/policy_loss", "losses/approx_kl"} <= set(tags)
+    for tag in tags:
+        until = k * BATCH if tag != "eval/return" else k * BATCH - 1  # B may evaluate again at k * BATCH on resume
+        a_logged, b_logged = [(s, v) for s, v in a[tag] if s <= until], [(s, v) for s, v in b[tag] if s <= until]
+        assert a_logged == b_logged and len(a_logged) >= 2, tag  # exact equality of steps and values
 
 
 @pytest.mark.slow

@@ -219,18 +219,6 @@ def test_same_seed_gives_identical_losses_single_env(trained_single_novideo, tra
     assert_identical_runs(trained_single_novideo, trained_single_novideo_again)
 
 
-def test_same_seed_gives_identical_losses_env_workers(trained_multi, trained_multi_again):
-    assert_identical_runs(trained_multi, trained_multi_again)
-
-
-def test_first_iteration_is_reproducible_with_env_workers(trained_multi, trained_multi_again):
-    # the first rollout starts from reset(seed=...): it, and the update on it, must match exactly
-    a, b = read_scalars(trained_multi.run_dir), read_scalars(trained_multi_again.run_dir)
-    for tag in ("losses/value_loss", "losses/policy_loss", "losses/approx_kl", "train/return"):
-        assert a[tag][0] == b[tag][0], tag
-    assert a["eval/return"][:2] == b["eval/return"][:2]
-
-
 def test_capture_video_writes_mp4(trained_single_video):
     videos = list((trained_single_video.run_dir / "videos").rglob("*.mp4"))
     assert videos, "no .mp4 under videos/"
