@@ -17,7 +17,7 @@ from types import SimpleNamespace
 import psutil
 import pytest
 import torch
-from conftest import PPO_PATH, read_scalars, run_ppo
+from conftest import PPO_PATH, LiveRun, read_scalars, run_ppo
 
 import ppo
 
@@ -269,8 +269,6 @@ def rank_processes(live) -> list[psutil.Process]:
 
 def live_job(cwd, args, action, timeout=120):
     """torchrun + ppo.py in its own session; `action(live)` signals it once iteration 2 has begun."""
-    from test_robustness import LiveRun
-
     live = LiveRun(args, cwd, launcher=TORCHRUN)
     try:
         live.wait_for("iter 2/", timeout=240)
