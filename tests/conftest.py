@@ -354,6 +354,8 @@ class Stopped:
         self.result, self.survivors, self.workers_seen, self.cwd = result, survivors, workers_seen, live.cwd
         self.exit_time = live.exit_time
         self.run_dir = single_run_dir(live.cwd)
+        # what the stop left, before a session fixture (resumed_b) goes on in the same directory
+        self.files = sorted(p.name for p in self.run_dir.iterdir())
         iters = [int(m.group(1)) for m in ITER_LINE.finditer(result.stdout)]
         self.completed = max(iters) if iters else 0  # iterations whose "iter" line was printed
         self.last_ckpt_path = self.run_dir / "last_ckpt.pt"

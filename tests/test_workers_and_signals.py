@@ -33,7 +33,7 @@ def test_sigint_to_the_process_group_stops_after_the_iteration(interrupted_b):
     assert ckpt["iteration"] == interrupted_b.completed, "last_ckpt.pt is not the last completed iteration"
     assert ckpt["global_step"] == ckpt["iteration"] * BATCH
     assert f"saved the last completed iteration ({interrupted_b.completed})" in interrupted_b.result.stderr
-    assert not (interrupted_b.run_dir / "final_ckpt.pt").exists()
+    assert "final_ckpt.pt" not in interrupted_b.files
 
 
 @pytest.mark.slow
