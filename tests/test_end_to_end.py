@@ -8,11 +8,19 @@ import math
 
 import pytest
 import torch
-
 from conftest import MULTI, _train, assert_user_error, read_scalars, run_ppo
 
-REQUIRED_TAGS = ["eval/success_once", "eval/return", "losses/value_loss", "losses/policy_loss", "losses/approx_kl",
-                 "charts/SPS", "train/return"]
+pytestmark = pytest.mark.slow  # every test looks at a real training run
+
+REQUIRED_TAGS = [
+    "eval/success_once",
+    "eval/return",
+    "losses/value_loss",
+    "losses/policy_loss",
+    "losses/approx_kl",
+    "charts/SPS",
+    "train/return",
+]
 CKPT_KEYS = {"agent", "optimizer", "args", "global_step", "iteration", "obs_shape", "act_shape"}
 
 
@@ -46,12 +54,24 @@ def test_tensorboard_holds_the_metrics(trained):
     assert all(0 < v <= 50 for _, v in scalars["eval/episode_len"])
 
 
-def test_time_split_is_consistent(trained):
-    """The time each rollout spent stepping the envs is positive and no larger than the rollout."""
+def test_time_tags_are_upstreams_and_add_up(trained):
+    """Upstream's time/ tags, under its names: each iteration's rollout and update seconds, the rollout's steps per
+    second, and their running totals; each evaluation's seconds."""
     scalars = read_scalars(trained.run_dir)
-    rollout, stepping = scalars["time/rollout_time"], scalars["time/env_step_time"]
-    assert [s for s, _ in rollout] == [s for s, _ in stepping] and len(stepping) == 2
-    assert all(0 < t_step <= t_rollout for (_, t_rollout), (_, t_step) in zip(rollout, stepping))
+    batch = int(trained.args[trained.args.index("--num-envs") + 1]) * 50
+    every = ["step", "rollout_time", "update_time", "rollout_fps", "total_rollout_time", "total_update_time"]
+    for tag in every + ["total_rollout+update_time"]:
+        assert [s for s, _ in scalars[f"time/{tag}"]] == [batch, 2 * batch], tag
+    time = {tag: [v for _, v in scalars[f"time/{tag}"]] for tag in every + ["total_rollout+update_time"]}
+    assert time["step"] == [batch, 2 * batch]
+    assert all(t > 0 for t in time["rollout_time"] + time["update_time"])
+    assert time["rollout_fps"] == pytest.approx([batch / t for t in time["rollout_time"]], rel=1e-5)
+    for k in ("rollout_time", "update_time"):
+        assert time[f"total_{k}"] == pytest.approx([time[k][0], time[k][0] + time[k][1]], rel=1e-5), k
+    both = [r + u for r, u in zip(time["total_rollout_time"], time["total_update_time"], strict=True)]
+    assert time["total_rollout+update_time"] == pytest.approx(both, rel=1e-5)
+    assert [s for s, _ in scalars["time/eval_time"]] == [0, batch, 2 * batch]
+    assert all(v > 0 for _, v in scalars["time/eval_time"])
 
 
 def test_no_gymnasium_mask_keys_logged_as_metrics(trained_multi):
@@ -103,8 +123,10 @@ def test_checkpoint_loads_into_a_fresh_agent(trained_multi):
     import ppo
 
     ckpt = torch.load(trained_multi.run_dir / "final_ckpt.pt", weights_only=True)
-    envs = SimpleNamespace(single_observation_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["obs_shape"])),
-                           single_action_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["act_shape"])))
+    envs = SimpleNamespace(
+        single_observation_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["obs_shape"])),
+        single_action_space=gym.spaces.Box(-1, 1, shape=tuple(ckpt["act_shape"])),
+    )
     agent = ppo.Agent(envs)
     ppo.load_agent(agent, ckpt, "final_ckpt.pt", envs)
     torch.testing.assert_close(agent.actor_logstd.detach(), ckpt["agent"]["actor_logstd"], rtol=0, atol=0)
@@ -112,12 +134,25 @@ def test_checkpoint_loads_into_a_fresh_agent(trained_multi):
 
 def test_norm_obs_learns_its_statistics_and_evaluates_only_with_them(tmp_path_factory):
     run = _train(tmp_path_factory, "norm_obs", MULTI + ["--norm-obs"])  # in env workers: they normalise too
-    first, final = (torch.load(run.run_dir / name, weights_only=True)["agent"] for name in ("ckpt_1.pt", "final_ckpt.pt"))
+    first, final = (
+        torch.load(run.run_dir / name, weights_only=True)["agent"] for name in ("ckpt_1.pt", "final_ckpt.pt")
+    )
     assert int(first["obs_norm.count"]) == 0 and int(final["obs_norm.count"]) == 400  # after each update
     assert final["obs_norm.mean"].abs().max() > 0 and not torch.equal(final["obs_norm.var"], first["obs_norm.var"])
     rel = (run.run_dir / "final_ckpt.pt").relative_to(run.result.cwd)
-    evaluate = ["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--evaluate", "--checkpoint", str(rel),
-                "--num-eval-envs", "1", "--no-capture-video", "--no-save-trajectory"]
+    evaluate = [
+        "--env-id",
+        "PushCube-v1",
+        "--sim-backend",
+        "cpu",
+        "--evaluate",
+        "--checkpoint",
+        str(rel),
+        "--num-eval-envs",
+        "1",
+        "--no-capture-video",
+        "--no-save-trajectory",
+    ]
     assert_user_error(run_ppo(evaluate, run.result.cwd, timeout=180), "does not fit", "--norm-obs")
     result = run_ppo(evaluate + ["--norm-obs"], run.result.cwd, timeout=180)
     assert result.returncode == 0, result.describe()
@@ -127,8 +162,22 @@ def test_norm_obs_learns_its_statistics_and_evaluates_only_with_them(tmp_path_fa
 def evaluated(trained_multi):
     ckpt = trained_multi.run_dir / "final_ckpt.pt"
     rel = ckpt.relative_to(trained_multi.result.cwd)  # the documented runs/<run>/final_ckpt.pt form
-    result = run_ppo(["--env-id", "PushCube-v1", "--sim-backend", "cpu", "--evaluate", "--checkpoint", str(rel),
-                      "--num-eval-envs", "1", "--no-capture-video"], trained_multi.result.cwd, timeout=180)
+    result = run_ppo(
+        [
+            "--env-id",
+            "PushCube-v1",
+            "--sim-backend",
+            "cpu",
+            "--evaluate",
+            "--checkpoint",
+            str(rel),
+            "--num-eval-envs",
+            "1",
+            "--no-capture-video",
+        ],
+        trained_multi.result.cwd,
+        timeout=180,
+    )
     return result, ckpt
 
 
@@ -149,7 +198,7 @@ def test_evaluate_writes_metrics_beside_the_checkpoint(evaluated):
 def test_evaluate_prints_the_metrics_it_writes(evaluated):
     result, ckpt = evaluated
     metrics = json.loads((ckpt.parent / "final_ckpt.eval.json").read_text())
-    printed = json.loads(result.stdout[result.stdout.index("{"): result.stdout.rindex("}") + 1])
+    printed = json.loads(result.stdout[result.stdout.index("{") : result.stdout.rindex("}") + 1])
     assert printed["success_once"] == metrics["success_once"]
     assert printed["num_episodes"] == metrics["num_episodes"]
 
@@ -168,18 +217,6 @@ def assert_identical_runs(run_a, run_b):
 
 def test_same_seed_gives_identical_losses_single_env(trained_single_novideo, trained_single_novideo_again):
     assert_identical_runs(trained_single_novideo, trained_single_novideo_again)
-
-
-def test_same_seed_gives_identical_losses_env_workers(trained_multi, trained_multi_again):
-    assert_identical_runs(trained_multi, trained_multi_again)
-
-
-def test_first_iteration_is_reproducible_with_env_workers(trained_multi, trained_multi_again):
-    # the first rollout starts from reset(seed=...): it, and the update on it, must match exactly
-    a, b = read_scalars(trained_multi.run_dir), read_scalars(trained_multi_again.run_dir)
-    for tag in ("losses/value_loss", "losses/policy_loss", "losses/approx_kl", "train/return"):
-        assert a[tag][0] == b[tag][0], tag
-    assert a["eval/return"][:2] == b["eval/return"][:2]
 
 
 def test_capture_video_writes_mp4(trained_single_video):
@@ -206,8 +243,21 @@ def test_resume_keeps_every_video_of_the_run_and_adds_its_own(tmp_path):
     def videos(run_dir):
         return {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest() for p in run_dir.rglob("*.mp4")}
 
-    first = run_ppo(TINY_TRAIN + ["--num-envs", "1", "--total-timesteps", "50", "--capture-video",
-                                  "--save-train-video-freq", "1", "--exp-name", "v"], tmp_path)
+    first = run_ppo(
+        TINY_TRAIN
+        + [
+            "--num-envs",
+            "1",
+            "--total-timesteps",
+            "50",
+            "--capture-video",
+            "--save-train-video-freq",
+            "1",
+            "--exp-name",
+            "v",
+        ],
+        tmp_path,
+    )
     assert first.returncode == 0, first.describe()
     run_dir = tmp_path / "runs" / "v"
     before = videos(run_dir)

@@ -3,6 +3,7 @@ one env per process would be, that the rollouts and evaluations the workers run 
 its envs, and the pool's protocol: a worker that dies, hangs or raises becomes one EnvWorkerError naming it."""
 
 import functools
+import math
 import os
 import re
 import signal
@@ -17,9 +18,20 @@ import torch
 import ppo
 
 
-@pytest.mark.parametrize("num_envs, max_workers, expected", [
-    (16, 2, 2), (16, 3, 2), (16, 16, 16), (16, 64, 16), (8, 4, 4), (2, 2, 2), (7, 2, 1), (9, 4, 3), (1, 8, 1),
-])
+@pytest.mark.parametrize(
+    "num_envs, max_workers, expected",
+    [
+        (16, 2, 2),
+        (16, 3, 2),
+        (16, 16, 16),
+        (16, 64, 16),
+        (8, 4, 4),
+        (2, 2, 2),
+        (7, 2, 1),
+        (9, 4, 3),
+        (1, 8, 1),
+    ],
+)
 def test_env_worker_count_shares_the_envs_evenly(num_envs, max_workers, expected):
     workers = ppo.env_worker_count(num_envs, max_workers)
     assert workers == expected
@@ -28,40 +40,58 @@ def test_env_worker_count_shares_the_envs_evenly(num_envs, max_workers, expected
 
 def make_pushcube(env_workers: int, for_eval: bool = False, **kwargs):
     """4 PushCube-v1 CPU envs (training or eval) in `env_workers` processes."""
-    args, backend = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", sim_backend="cpu", num_envs=4, num_eval_envs=4,
-                                              num_eval_steps=50, env_workers=env_workers, capture_video=False,
-                                              **kwargs),
-                                     cuda_available=False)
+    args, backend = ppo.resolve_args(
+        ppo.Args(
+            env_id="PushCube-v1",
+            sim_backend="cpu",
+            num_envs=4,
+            num_eval_envs=4,
+            num_eval_steps=50,
+            env_workers=env_workers,
+            capture_video=False,
+            **kwargs,
+        ),
+        cuda_available=False,
+    )
     envs = ppo.make_envs(args, backend, 4, torch.device("cpu"), for_eval=for_eval)
     assert envs.num_envs == 4 and len(envs.processes) == env_workers == len(envs.groups)
     return args, envs
 
 
-def _episode(env_workers: int, steps: int):
-    """Seeded reset and `steps` fixed random actions through 4 PushCube-v1 CPU envs in `env_workers` processes."""
-    _, envs = make_pushcube(env_workers)
+def first_episode(env_workers: int):
+    """A 50-step rollout from a seeded reset of 4 PushCube-v1 CPU envs in `env_workers` processes, by a policy whose
+    every action is one fixed vector: log std -inf (no noise) and a mean of its output layer's bias alone, since a
+    matmul's last bits depend on how many rows it has, and one process per env has 1 row where 2 of 2 have 2."""
+    args, envs = make_pushcube(env_workers, num_steps=50)
     try:
-        obs = envs.reset(seed=11)
-        actions = torch.rand((steps, 4) + envs.single_action_space.shape, generator=torch.Generator().manual_seed(0)) * 2 - 1
-        trace = [obs]
-        for t in range(steps):
-            trace += envs.raw_step(actions[t])
-        return trace, envs.single_observation_space
+        agent = ppo.Agent(envs)
+        with torch.no_grad():
+            agent.actor_logstd.fill_(-math.inf)
+            agent.actor_mean[-1].weight.zero_()
+            agent.actor_mean[-1].bias.copy_(torch.linspace(-0.8, 0.8, envs.single_action_space.shape[0]))
+        buf = ppo.Rollout.empty(50, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu")
+        _, next_done, _ = envs.rollout(agent, buf, envs.reset(seed=11), torch.zeros(4), args)
+        return buf, next_done, envs.single_observation_space
     finally:
         envs.close()
 
 
+@pytest.mark.slow
 def test_batched_env_workers_match_one_process_per_env():
     """The whole first episode (PushCube-v1's 50 steps, ending in truncation) is identical whether 4 envs run in 4
-    processes or 2 processes of 2: observations, rewards, terminations and truncations. (The next episodes' initial
-    states are not: unseeded resets draw from each worker process's torch RNG.)"""
-    one_each, space = _episode(env_workers=4, steps=50)
-    batched, space_batched = _episode(env_workers=2, steps=50)
-    assert space == space_batched and space.shape == one_each[0].shape[1:]
-    next_initial = -4  # the observation returned by the 50th step: the auto-reset's
-    for i, (a, b) in enumerate(zip(one_each, batched, strict=True)):
-        assert torch.equal(a, b) or i == len(batched) + next_initial, i
-    assert batched[-1].all() and not batched[-2].any()  # every episode truncated at step 50, none terminated
+    processes or 2 processes of 2: observations, rewards and episode ends. (The next episodes' initial states are not:
+    unseeded resets draw from each worker process's torch RNG.)"""
+    one_each, done_one_each, space = first_episode(env_workers=4)
+    batched, done_batched, space_batched = first_episode(env_workers=2)
+    assert space == space_batched and space.shape == one_each.obs.shape[2:]
+    assert torch.equal(one_each.actions, batched.actions) and one_each.actions.std() > 0.3  # the fixed vector
+    for name in ("obs", "rewards", "dones"):
+        assert torch.equal(getattr(one_each, name), getattr(batched, name)), name
+    assert torch.equal(one_each.final_values != 0, batched.final_values != 0)  # bootstrapped at the same steps
+    assert (batched.final_values[-1] != 0).all()
+    assert not torch.equal(batched.obs[-1, 0], batched.obs[-1, 1]) and batched.rewards.std() > 0  # 4 envs, moving
+    assert not batched.dones.any() and done_batched.all() and done_one_each.all()  # every episode truncated at 50
+    assert batched.rewards.std() > 0
 
 
 class CountingEnv(gym.Env):
@@ -84,7 +114,11 @@ class CountingEnv(gym.Env):
     def step(self, action):
         self.t += 1
         end = self.t == self.length
-        info = dict(episode=dict(success_once=self.env_id == 1, return_=np.float32(10 * self.env_id + self.t))) if end else {}
+        info = (
+            dict(episode=dict(success_once=self.env_id == 1, return_=np.float32(10 * self.env_id + self.t)))
+            if end
+            else {}
+        )
         return self.obs(), float(self.env_id), end and not self.truncates, end and self.truncates, info
 
 
@@ -123,14 +157,14 @@ class AutogradModeEnv(CountingEnv):
 
 def test_env_workers_step_their_envs_in_inference_mode():
     """ManiSkill's CPU step is many small tensor ops: the workers reset and step their envs under
-    torch.inference_mode, which skips autograd's bookkeeping of them, in rollouts and raw steps alike."""
+    torch.inference_mode, which skips autograd's bookkeeping of them."""
     env_fns = [functools.partial(AutogradModeEnv, i, 3, True) for i in range(2)]
     pool = ppo.EnvWorkerPool(env_fns, [1, 2], 60.0, name="worker", norm_obs=False)
     try:
         args = ppo.Args(num_steps=4)
         buf = ppo.Rollout.empty(args.num_steps, 2, (2,), (1,), "cpu")
         next_obs, *_ = pool.rollout(ppo.Agent(pool), buf, pool.reset(seed=0), torch.zeros(2), args)
-        seen = torch.cat([buf.obs.flatten(0, 1), next_obs, pool.raw_step(torch.zeros(2, 1))[0]])
+        seen = torch.cat([buf.obs.flatten(0, 1), next_obs])  # buf.obs[0]: the reset's
     finally:
         pool.close()
     assert seen.tolist() == [[1.0, 0.0]] * len(seen)
@@ -142,7 +176,7 @@ def test_env_workers_step_their_envs_in_inference_mode():
 def worker_rollouts():
     """Two rollouts of 60 steps (PushCube-v1 truncates at 50) in 2 workers of 2 envs with one policy from the same
     seeded reset and trainer seed, a third with another trainer seed, then the first one's actions replayed through
-    the workers' envs from the same reset."""
+    the same 4 envs in this process from the same reset."""
     args, envs = make_pushcube(2, num_steps=60, reward_scale=0.5)
     try:
         torch.manual_seed(0)
@@ -151,21 +185,27 @@ def worker_rollouts():
         bounds = ppo.action_bounds(envs, "cpu")
 
         def rollout(trainer_seed):
-            buf = ppo.Rollout.empty(args.num_steps, 4, envs.single_observation_space.shape,
-                                    envs.single_action_space.shape, "cpu")
+            buf = ppo.Rollout.empty(
+                args.num_steps, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu"
+            )
             obs = envs.reset(seed=11)
             torch.manual_seed(trainer_seed)
             out = envs.rollout(agent, buf, obs, torch.zeros(4), args)
             return SimpleNamespace(buf=buf, initial=obs, out=out)
 
         first, again, other = rollout(0), rollout(0), rollout(1)
-        envs.reset(seed=11)
-        replayed = [envs.raw_step(torch.clamp(first.buf.actions[t], *bounds))[:2] for t in range(args.num_steps)]
-        return SimpleNamespace(agent=agent, first=first, again=again, other=other, replayed=replayed)
     finally:
         envs.close()
+    in_process = ppo.CPUEnvs(ppo.cpu_env_fns(args, 4, for_eval=False))  # the same 4 envs, reset as the workers' were
+    try:
+        in_process.reset(seed=11)
+        replayed = [in_process.step(torch.clamp(first.buf.actions[t], *bounds))[:2] for t in range(args.num_steps)]
+    finally:
+        in_process.close()
+    return SimpleNamespace(agent=agent, first=first, again=again, other=other, replayed=replayed)
 
 
+@pytest.mark.slow
 def test_worker_rollouts_hold_the_trainers_policy_and_their_envs_in_place(worker_rollouts):
     first, agent = worker_rollouts.first, worker_rollouts.agent
     buf = first.buf
@@ -186,16 +226,18 @@ def test_worker_rollouts_hold_the_trainers_policy_and_their_envs_in_place(worker
                 assert torch.equal(buf.obs[t + 1, env], obs[env]), (t, env)
 
 
+@pytest.mark.slow
 def test_worker_rollouts_bootstrap_every_episode_end_and_count_it(worker_rollouts):
     buf = worker_rollouts.first.buf
-    next_obs, next_done, stats, step_time = worker_rollouts.first.out
+    next_obs, next_done, stats = worker_rollouts.first.out
     ends = torch.cat([buf.dones[1:], next_done[None]])  # ends[t]: an episode ended at step t
     assert ends[49].all() and ends.sum() >= 4
     assert torch.equal(buf.final_values != 0, ends.bool())  # bootstrap_at_done="always"
     assert int(stats.count) == int(ends.sum()) and 0 <= stats.means()["success_once"] <= 1
-    assert next_obs.shape == buf.obs.shape[1:] and step_time > 0
+    assert next_obs.shape == buf.obs.shape[1:]
 
 
+@pytest.mark.slow
 def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):
     first, again, other = worker_rollouts.first.buf, worker_rollouts.again.buf, worker_rollouts.other.buf
     assert torch.equal(first.actions, again.actions) and torch.equal(first.obs, again.obs)
@@ -203,6 +245,7 @@ def test_worker_rollouts_reproduce_from_the_trainers_seed(worker_rollouts):
     assert not torch.equal(first.actions, other.actions)
 
 
+@pytest.mark.slow
 def test_evaluation_in_the_workers_matches_the_same_envs_in_process():
     """evaluate() in 2 CPU workers (each evaluating its own envs with a copy of the policy) gives the metrics that
     evaluating the same 4 envs in this process gives, over every env's episode."""
@@ -231,15 +274,19 @@ def test_a_worker_that_raises_is_named_and_the_pool_closes():
     try:
         buf = ppo.Rollout.empty(5, 4, envs.single_observation_space.shape, envs.single_action_space.shape, "cpu")
         wrong_obs = torch.zeros(4, 3)  # not PushCube-v1's observation size: collect_rollout raises in the workers
-        with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 0 \(pid {processes[0].pid}\) failed: RuntimeError"):
+        with pytest.raises(
+            ppo.EnvWorkerError, match=rf"^CPU env worker 0 \(pid {processes[0].pid}\) failed: RuntimeError"
+        ):
             envs.rollout(ppo.Agent(envs), buf, wrong_obs, torch.zeros(4), args)
     finally:
         envs.close()
     assert not any(p.is_alive() for p in processes)
 
 
-@pytest.mark.parametrize("sig, message", [(signal.SIGKILL, "died with exit code -9"),
-                                          (signal.SIGSTOP, "did not answer within 2s (--env-worker-timeout)")])
+@pytest.mark.parametrize(
+    "sig, message",
+    [(signal.SIGKILL, "died with exit code -9"), (signal.SIGSTOP, "did not answer within 2s (--env-worker-timeout)")],
+)
 def test_a_worker_that_dies_or_hangs_is_named_and_the_pool_closes(sig, message):
     _, envs = make_pushcube(2)  # the default timeout while the workers build their envs: slow on a loaded machine
     processes = list(envs.processes)
@@ -248,7 +295,9 @@ def test_a_worker_that_dies_or_hangs_is_named_and_the_pool_closes(sig, message):
         envs.timeout = 2.0
         os.kill(processes[1].pid, sig)
         start = time.time()
-        with pytest.raises(ppo.EnvWorkerError, match=rf"^CPU env worker 1 \(pid {processes[1].pid}\) {re.escape(message)}"):
+        with pytest.raises(
+            ppo.EnvWorkerError, match=rf"^CPU env worker 1 \(pid {processes[1].pid}\) {re.escape(message)}"
+        ):
             envs.reset(seed=0)
         assert time.time() - start < 10
     finally:
