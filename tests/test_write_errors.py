@@ -6,6 +6,8 @@ from __future__ import annotations
 
 import subprocess
 import sys
+import threading
+import types
 
 import pytest
 import torch
@@ -23,9 +25,8 @@ from conftest import (
     stopped_run,
 )
 
-pytestmark = pytest.mark.slow  # real training and evaluation runs
 
-
+@pytest.mark.slow
 def test_full_disk_at_a_checkpoint_stops_with_the_last_good_one(tmp_path):
     (tmp_path / "runs" / "full").mkdir(parents=True)  # an empty directory is no earlier run
     (tmp_path / "runs" / "full" / "ckpt_4.pt.tmp").symlink_to("/dev/full")  # where ckpt_4.pt is written first
@@ -52,6 +53,7 @@ def test_full_disk_at_a_checkpoint_stops_with_the_last_good_one(tmp_path):
     assert_no_survivors(stopped)
 
 
+@pytest.mark.slow
 def test_full_disk_at_the_eval_json_is_a_one_line_error(run_a, tmp_path):
     run_dir = copy_run(run_a[1], tmp_path)
     (run_dir / "final_ckpt.eval.json.tmp").symlink_to("/dev/full")
@@ -64,6 +66,7 @@ def test_full_disk_at_the_eval_json_is_a_one_line_error(run_a, tmp_path):
     assert not (run_dir / "final_ckpt.eval.json").exists() and not list(run_dir.glob("*.tmp"))
 
 
+@pytest.mark.slow
 def test_file_size_quota_on_the_tensorboard_events_is_a_one_line_error(tmp_path):
     import resource
 
@@ -104,3 +107,26 @@ def test_file_size_quota_on_the_tensorboard_events_is_a_one_line_error(tmp_path)
     )
     assert result.stderr.strip() == last, result.describe()  # not even the writer thread's traceback
     assert "done:" not in result.stdout
+
+
+def test_a_write_the_tensorboard_thread_failed_last_is_raised_at_close(tmp_path, capsys, monkeypatch):
+    """SummaryWriter.close does not raise what its writer thread failed to write: RunRecord keeps it and says so."""
+    import ppo
+
+    def in_a_thread(error: Exception):
+        def fail():
+            raise error
+
+        thread = threading.Thread(target=fail)
+        thread.start()
+        thread.join()
+
+    monkeypatch.setattr(threading, "excepthook", threading.excepthook)  # RunRecord sets its own: put it back after
+    learner = types.SimpleNamespace(global_step=0, iteration=0)
+    record = ppo.RunRecord(ppo.Args(), tmp_path / "run", learner, None, None, purge_step=None)
+    in_a_thread(OSError(28, "No space left on device"))
+    assert "Traceback" not in capsys.readouterr().err  # kept, not printed
+    with pytest.raises(ppo.WriteError, match=r"cannot write .*events\.out\.tfevents.* \(No space left on device\)"):
+        record.__exit__(None, None, None)
+    in_a_thread(ValueError("not a write"))  # any other error of a thread keeps Python's own report
+    assert "ValueError: not a write" in capsys.readouterr().err
