@@ -26,27 +26,10 @@ ROOT = Path(__file__).resolve().parent.parent
 sys.path.insert(0, str(ROOT))
 import ppo  # noqa: E402
 
-RUN = [
-    "--sim-backend",
-    "cpu",
-    "--num-envs",
-    "2",
-    "--env-workers",
-    "2",
-    "--num-steps",
-    "20",
-    "--total-timesteps",
-    "40",
-    "--num-minibatches",
-    "2",
-    "--num-eval-envs",
-    "2",
-    "--eval-freq",
-    "1",
-    "--no-capture-video",
-    "--exp-name",
-    "t",
-]
+RUN = (
+    "--sim-backend cpu --num-envs 2 --env-workers 2 --num-steps 20 --total-timesteps 40 --num-minibatches 2 "
+    "--num-eval-envs 2 --eval-freq 1 --no-capture-video --exp-name t"
+).split()
 
 
 def run_task(env_id: str, timeout: float) -> dict:

@@ -30,26 +30,10 @@ if str(REPO) not in sys.path:
     sys.path.insert(0, str(REPO))
 
 # Tiny-but-real training settings: one PushCube episode (50-step horizon) per env per iteration, 2 iterations.
-TINY_TRAIN = [
-    "--env-id",
-    "PushCube-v1",
-    "--sim-backend",
-    "cpu",
-    "--num-steps",
-    "50",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--num-eval-steps",
-    "50",
-    "--eval-freq",
-    "1",
-    "--seed",
-    "3",
-]
+TINY_TRAIN = (
+    "--env-id PushCube-v1 --sim-backend cpu --num-steps 50 --num-minibatches 2 --update-epochs 2 --num-eval-envs 1 "
+    "--num-eval-steps 50 --eval-freq 1 --seed 3"
+).split()
 
 
 @dataclass
@@ -180,33 +164,15 @@ def trained_single_novideo_again(tmp_path_factory) -> TrainedRun:
 
 
 # ----------------------------------------------------------------------------------- the stopped and resumed runs
-BASE = [
-    "--env-id",
-    "PushCube-v1",
-    "--sim-backend",
-    "cpu",
-    "--num-eval-envs",
-    "1",
-    "--num-steps",
-    "50",
-    "--num-minibatches",
-    "2",
-    "--no-capture-video",
-]
+BASE = (
+    "--env-id PushCube-v1 --sim-backend cpu --num-eval-envs 1 --num-steps 50 --num-minibatches 2 --no-capture-video"
+).split()
 WORKERS = BASE + ["--num-envs", "2", "--env-workers", "2"]  # one env worker process per env: the EnvWorkerPool path
 BATCH = 100  # 2 envs * 50 steps
 # A and B of the resume tests: 4 iterations, a checkpoint before each (ckpt_<k+1>.pt holds k completed iterations)
-RESUME_ARGS = WORKERS + [
-    "--total-timesteps",
-    "400",
-    "--eval-freq",
-    "1",
-    "--seed",
-    "5",
-    "--anneal-lr",
-    "--mean-l2-growth",
-    "100",
-]  # the pull's coefficient: 0.01 + 100 * steps / 1e6
+RESUME_ARGS = (
+    WORKERS + "--total-timesteps 400 --eval-freq 1 --seed 5 --anneal-lr --mean-l2-growth 100".split()
+)  # the pull's coefficient: 0.01 + 100 * steps / 1e6
 # runs that the tests stop long before their end; no evaluation after the first
 LONG_ARGS = WORKERS + ["--total-timesteps", "100000", "--eval-freq", "1000", "--seed", "7"]
 ITER_LINE = re.compile(r"^iter (\d+)/(\d+) \| step (\d+)", re.M)

@@ -10,19 +10,9 @@ from pathlib import Path
 import pytest
 from conftest import PPO_PATH, assert_user_error, run_ppo
 
-TINY = [
-    "--env-id",
-    "PushCube-v1",
-    "--sim-backend",
-    "cpu",
-    "--num-steps",
-    "50",
-    "--num-minibatches",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--no-capture-video",
-]
+TINY = (
+    "--env-id PushCube-v1 --sim-backend cpu --num-steps 50 --num-minibatches 2 --num-eval-envs 1 --no-capture-video"
+).split()
 
 
 def copy_checkpoint(trained, tmp_path, name="final_ckpt.pt") -> Path:
@@ -118,18 +108,7 @@ def test_help_into_a_pipe_whose_reader_left_ends_quietly(tmp_path):
 # ------------------------------------------------------------------------------------------------------- env id / mode
 def test_unknown_env_id_suggests_the_close_match(tmp_path):
     result = run_ppo(
-        [
-            "--env-id",
-            "PushCub-v1",
-            "--num-envs",
-            "2",
-            "--num-steps",
-            "50",
-            "--total-timesteps",
-            "100",
-            "--num-minibatches",
-            "2",
-        ],
+        "--env-id PushCub-v1 --num-envs 2 --num-steps 50 --total-timesteps 100 --num-minibatches 2".split(),
         tmp_path,
         timeout=120,
     )

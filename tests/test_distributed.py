@@ -138,27 +138,10 @@ def test_every_rank_names_a_new_run_with_rank_0s_time(tmp_path):
 # ------------------------------------------------------------------------------------------- real 2-rank PushCube runs
 # 4 envs over 2 ranks: each rank's 2 in a CPU env worker of its own (the node's 2 cores split between the ranks).
 # 4 iterations of 200 steps (all ranks' envs), a checkpoint at each.
-RUN = [
-    "--env-id",
-    "PushCube-v1",
-    "--sim-backend",
-    "cpu",
-    "--num-envs",
-    "4",
-    "--num-steps",
-    "50",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--eval-freq",
-    "1",
-    "--no-capture-video",
-    "--seed",
-    "4",
-]
+RUN = (
+    "--env-id PushCube-v1 --sim-backend cpu --num-envs 4 --num-steps 50 --num-minibatches 2 --update-epochs 2 "
+    "--num-eval-envs 1 --eval-freq 1 --no-capture-video --seed 4"
+).split()
 ITER_LINE = re.compile(r"^iter (\d+)/(\d+) \| step (\d+)", re.M)
 
 

@@ -12,15 +12,9 @@ from conftest import MULTI, _train, assert_user_error, read_scalars, run_ppo
 
 pytestmark = pytest.mark.slow  # every test looks at a real training run
 
-REQUIRED_TAGS = [
-    "eval/success_once",
-    "eval/return",
-    "losses/value_loss",
-    "losses/policy_loss",
-    "losses/approx_kl",
-    "charts/SPS",
-    "train/return",
-]
+REQUIRED_TAGS = (
+    "eval/success_once eval/return losses/value_loss losses/policy_loss losses/approx_kl charts/SPS train/return"
+).split()
 CKPT_KEYS = {"agent", "optimizer", "args", "global_step", "iteration", "obs_shape", "act_shape"}
 
 
@@ -244,18 +238,7 @@ def test_resume_keeps_every_video_of_the_run_and_adds_its_own(tmp_path):
         return {str(p.relative_to(run_dir)): hashlib.sha256(p.read_bytes()).hexdigest() for p in run_dir.rglob("*.mp4")}
 
     first = run_ppo(
-        TINY_TRAIN
-        + [
-            "--num-envs",
-            "1",
-            "--total-timesteps",
-            "50",
-            "--capture-video",
-            "--save-train-video-freq",
-            "1",
-            "--exp-name",
-            "v",
-        ],
+        TINY_TRAIN + "--num-envs 1 --total-timesteps 50 --capture-video --save-train-video-freq 1 --exp-name v".split(),
         tmp_path,
     )
     assert first.returncode == 0, first.describe()

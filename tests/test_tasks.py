@@ -21,25 +21,10 @@ from conftest import PPO_PATH, REPO, assert_user_error, read_scalars, run_dirs, 
 
 import ppo
 
-SHORT = [
-    "--sim-backend",
-    "cpu",
-    "--num-envs",
-    "2",
-    "--env-workers",
-    "2",
-    "--num-steps",
-    "20",
-    "--total-timesteps",
-    "40",
-    "--num-minibatches",
-    "2",
-    "--num-eval-envs",
-    "2",
-    "--eval-freq",
-    "1",
-    "--no-capture-video",
-]
+SHORT = (
+    "--sim-backend cpu --num-envs 2 --env-workers 2 --num-steps 20 --total-timesteps 40 --num-minibatches 2 "
+    "--num-eval-envs 2 --eval-freq 1 --no-capture-video"
+).split()
 
 
 @pytest.fixture(scope="module")
@@ -95,17 +80,10 @@ def two_robots(tmp_path_factory):
     trained = run_ppo(["--env-id", "TwoRobotPickCube-v1", *SHORT, "--exp-name", "two"], cwd, timeout=300)
     assert trained.returncode == 0, trained.describe()
     evaluated = run_ppo(
-        [
-            "--env-id",
-            "TwoRobotPickCube-v1",
-            "--sim-backend",
-            "cpu",
-            "--num-eval-envs",
-            "2",
-            "--evaluate",
-            "--checkpoint",
-            "runs/two/final_ckpt.pt",
-        ],
+        (
+            "--env-id TwoRobotPickCube-v1 --sim-backend cpu --num-eval-envs 2 --evaluate --checkpoint "
+            "runs/two/final_ckpt.pt"
+        ).split(),
         cwd,
         timeout=300,
     )

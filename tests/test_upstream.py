@@ -13,27 +13,10 @@ import torch
 from conftest import assert_user_error, read_scalars, run_ppo
 
 # one in-process env (the cheapest start-up), 3 iterations of 50 steps, a checkpoint at each
-TINY = [
-    "--env-id",
-    "PushCube-v1",
-    "--sim-backend",
-    "cpu",
-    "--num-envs",
-    "1",
-    "--num-steps",
-    "50",
-    "--num-minibatches",
-    "2",
-    "--update-epochs",
-    "2",
-    "--num-eval-envs",
-    "1",
-    "--eval-freq",
-    "1",
-    "--no-capture-video",
-    "--seed",
-    "2",
-]
+TINY = (
+    "--env-id PushCube-v1 --sim-backend cpu --num-envs 1 --num-steps 50 --num-minibatches 2 --update-epochs 2 "
+    "--num-eval-envs 1 --eval-freq 1 --no-capture-video --seed 2"
+).split()
 LR = 3e-4
 
 
