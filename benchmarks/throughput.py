@@ -1,6 +1,6 @@
 """The simulator's limit against ppo.py's training speed, for the same task, envs and wrappers.
 
-    python benchmarks/throughput.py --env-id PushCube-v1 [--rounds 5] [--iterations 2] [--raw-steps 100] [-- flags]
+    python benchmarks/throughput.py --env-id PushCube-v1 [--rounds 5] [--iterations 2] [--raw-steps 200] [-- flags]
 
 This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the figures are taken in
 turns, in one process, over envs made alike (ppo.py's own makers, at the preset or the ppo.py flags given): each round
@@ -37,7 +37,7 @@ def main():
     parser.add_argument("--env-id", default="PushCube-v1")
     parser.add_argument("--rounds", type=int, default=5, help="rounds of raw steps then training iterations")
     parser.add_argument("--iterations", type=int, default=2, help="training iterations per round")
-    parser.add_argument("--raw-steps", type=int, default=100, help="raw steps per env per round")
+    parser.add_argument("--raw-steps", type=int, default=200, help="raw steps per env per round")
     parser.add_argument("ppo_flags", nargs="*", help="extra ppo.py flags (after --)")
     opts = parser.parse_args()
 
