@@ -134,44 +134,23 @@ def test_norm_obs_learns_its_statistics_and_evaluates_only_with_them(tmp_path_fa
     assert int(first["obs_norm.count"]) == 0 and int(final["obs_norm.count"]) == 400  # after each update
     assert final["obs_norm.mean"].abs().max() > 0 and not torch.equal(final["obs_norm.var"], first["obs_norm.var"])
     rel = (run.run_dir / "final_ckpt.pt").relative_to(run.result.cwd)
-    evaluate = [
-        "--env-id",
-        "PushCube-v1",
-        "--sim-backend",
-        "cpu",
-        "--evaluate",
-        "--checkpoint",
-        str(rel),
-        "--num-eval-envs",
-        "1",
-        "--no-capture-video",
-        "--no-save-trajectory",
-    ]
+    evaluate = [*evaluate_flags(rel), "--no-save-trajectory"]
     assert_user_error(run_ppo(evaluate, run.result.cwd, timeout=180), "does not fit", "--norm-obs")
     result = run_ppo(evaluate + ["--norm-obs"], run.result.cwd, timeout=180)
     assert result.returncode == 0, result.describe()
+
+
+def evaluate_flags(checkpoint) -> list[str]:
+    """`--evaluate` of a PushCube-v1 checkpoint on CPU, one eval env, no video."""
+    flags = "--env-id PushCube-v1 --sim-backend cpu --evaluate --num-eval-envs 1 --no-capture-video".split()
+    return [*flags, "--checkpoint", str(checkpoint)]
 
 
 @pytest.fixture(scope="module")
 def evaluated(trained_multi):
     ckpt = trained_multi.run_dir / "final_ckpt.pt"
     rel = ckpt.relative_to(trained_multi.result.cwd)  # the documented runs/<run>/final_ckpt.pt form
-    result = run_ppo(
-        [
-            "--env-id",
-            "PushCube-v1",
-            "--sim-backend",
-            "cpu",
-            "--evaluate",
-            "--checkpoint",
-            str(rel),
-            "--num-eval-envs",
-            "1",
-            "--no-capture-video",
-        ],
-        trained_multi.result.cwd,
-        timeout=180,
-    )
+    result = run_ppo(evaluate_flags(rel), trained_multi.result.cwd, timeout=180)
     return result, ckpt
 
 

@@ -179,29 +179,11 @@ def test_total_loss_combines_terms_with_their_coefficients():
 
 def test_mean_l2_loss_is_the_squared_mean_summed_over_dimensions():
     # means (0.5, 0) and (0.1, -0.2): mean(0.25, 0.01 + 0.04) = 0.15
-    loss, s = call(
-        [1.0, 1.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        make_args(mean_l2_coef=0.1),
-        mean=[[0.5, 0.0], [0.1, -0.2]],
-    )
+    loss, s = call([1.0, 1.0], *[[0.0, 0.0]] * 5, make_args(mean_l2_coef=0.1), mean=[[0.5, 0.0], [0.1, -0.2]])
     close(s["mean_l2_loss"], 0.15)
     close(loss, 0.1 * 0.15)  # the other terms are 0
     # past the action bounds too: means (2, 0) and (0, 0): mean(4, 0) = 2
-    loss, s = call(
-        [1.0, 1.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        [0.0, 0.0],
-        make_args(mean_l2_coef=0.1),
-        mean=[[2.0, 0.0], [0.0, 0.0]],
-    )
+    loss, s = call([1.0, 1.0], *[[0.0, 0.0]] * 5, make_args(mean_l2_coef=0.1), mean=[[2.0, 0.0], [0.0, 0.0]])
     close(loss, 0.1 * 2.0)
 
 
