@@ -132,28 +132,15 @@ def test_value_loss_clipped_takes_the_larger_error():
     # sample 3: old 1.0, new 0.0 -> clipped 0.8; return -1.0: max(1^2, 1.8^2) = 3.24
     # sample 4: old 0.0, new 2.0 -> clipped 0.2; return 3.0: max(1^2, 2.8^2) = 7.84
     # sample 5: old 0.0, new -1.0 -> clipped -0.2; return 1.0: max(2^2, 1.2^2) = 4.0 (unclipped is larger)
-    loss, s = call(
-        [1.0] * 5,
-        [0.0] * 5,
-        newvalue=[1.0, 0.1, 0.0, 2.0, -1.0],
-        oldvalue=[0.0, 0.0, 1.0, 0.0, 0.0],
-        returns=[1.0, 2.0, -1.0, 3.0, 1.0],
-        entropy=[0.0] * 5,
-        args=args,
+    values = dict(
+        newvalue=[1.0, 0.1, 0.0, 2.0, -1.0], oldvalue=[0.0, 0.0, 1.0, 0.0, 0.0], returns=[1.0, 2.0, -1.0, 3.0, 1.0]
     )
+    loss, s = call([1.0] * 5, [0.0] * 5, **values, entropy=[0.0] * 5, args=args)
     expected = 0.5 * (0.64 + 3.61 + 3.24 + 7.84 + 4.0) / 5
     close(s["value_loss"], expected)
     close(loss, 0.5 * expected)
     # with clip_vloss off the same inputs give 0.5 * mean(0, 1.9^2, 1, 1, 4)
-    _, s_off = call(
-        [1.0] * 5,
-        [0.0] * 5,
-        newvalue=[1.0, 0.1, 0.0, 2.0, -1.0],
-        oldvalue=[0.0, 0.0, 1.0, 0.0, 0.0],
-        returns=[1.0, 2.0, -1.0, 3.0, 1.0],
-        entropy=[0.0] * 5,
-        args=make_args(clip_vloss=False),
-    )
+    _, s_off = call([1.0] * 5, [0.0] * 5, **values, entropy=[0.0] * 5, args=make_args(clip_vloss=False))
     close(s_off["value_loss"], 0.5 * (0.0 + 3.61 + 1.0 + 1.0 + 4.0) / 5)
 
 
