@@ -1381,11 +1381,13 @@ def load_checkpoint(path: str) -> dict:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)  # load_state_dict moves it
     except Exception as e:  # truncated, corrupt or not a torch file: many exception types, one message
         refused, objects = isinstance(e, pickle.UnpicklingError), []  # by weights_only, in words that advise unpickling
-        with contextlib.suppress(Exception), zipfile.ZipFile(path) as archive:  # the objects, other than torch's own
-            pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
-            names = [arg.replace(" ", ".") for op, arg, _ in pickletools.genops(pickled) if op.name == "GLOBAL"]
-            objects = [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch" and n != "collections.OrderedDict"]
-        if refused and objects:
+        if refused:  # name the objects the file's pickle imports, other than torch's own
+            with contextlib.suppress(Exception), zipfile.ZipFile(path) as archive:
+                pickled = archive.read(next(n for n in archive.namelist() if n.endswith("data.pkl")))
+                names = [arg.replace(" ", ".") for op, arg, _ in pickletools.genops(pickled) if op.name == "GLOBAL"]
+                objects = [n for n in dict.fromkeys(names) if n.split(".")[0] != "torch"]
+                objects = [n for n in objects if n != "collections.OrderedDict"]
+        if objects:
             fail(
                 f"checkpoint {path} holds pickled Python objects ({', '.join(objects[:3])}), not only tensors; "
                 "ppo.py loads weights only, as unpickling such a file can run any code: use a ppo.py checkpoint"
