@@ -458,7 +458,7 @@ def make_learner(args: Args, envs, ckpt: Optional[dict], device) -> Learner:
 
 def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> IterationResult:
     """One iteration: this step's learning rate and mean pull, a rollout, GAE, the PPO update on update_threads torch
-    threads, then the observation statistics. benchmarks/throughput.py times this very function."""
+    threads, then the observation statistics; the learner counts it. benchmarks/throughput.py times this function."""
     agent, optimizer, buf = learner.agent, learner.optimizer, learner.buf
     if args.anneal_lr:  # what a fresh run of this --total-timesteps has at this step
         optimizer.param_groups[0]["lr"] = (1.0 - learner.global_step / args.total_timesteps) * args.learning_rate
@@ -482,6 +482,7 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
     if args.norm_obs:
         agent.obs_norm.update(buf.obs.flatten(0, 1))
     update_time = time.time() - update_start
+    learner.iteration, learner.global_step = learner.iteration + 1, learner.global_step + args.batch_size
     return IterationResult(episode_stats, losses, diverged, mean_l2_coef, rollout_time, update_time)
 
 
@@ -517,7 +518,6 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], devi
                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
                         "--learning-rate or --reward-scale"
                     )
-                learner.iteration, learner.global_step = iteration, learner.global_step + args.batch_size
                 record.log_iteration(result, episode_stats)
                 if signum is not None:
                     record.stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)
@@ -1136,8 +1136,7 @@ class EnvWorkerPool:
     def rollout(self, agent, buf, next_obs, next_done, args: Args):
         """collect_rollout in every worker at once, each over its own envs, into `buf`. The workers' seeds come from
         the trainer's RNG, so a run, and a resumed run, reproduces its action noise."""
-        policy = {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}  # numpy: see the messages
-        seeds = torch.randint(2**31 - 1, (len(self.groups),)).tolist()
+        policy, seeds = policy_state(agent), torch.randint(2**31 - 1, (len(self.groups),)).tolist()
         obs, done = next_obs.cpu().numpy(), next_done.cpu().numpy()
         messages = [RunRollout(policy, obs[g], done[g], args, seed) for g, seed in zip(self.groups, seeds, strict=True)]
         self._send(messages)
@@ -1153,8 +1152,7 @@ class EnvWorkerPool:
 
     def evaluate(self, agent, num_eval_steps: int, seed: int) -> dict[str, float]:
         """evaluate() in every worker at once on its own envs (env i reset with seed + i): all their episodes' means."""
-        policy = {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
-        self._send([Evaluate(policy, num_eval_steps, seed + group.start) for group in self.groups])
+        self._send([Evaluate(policy_state(agent), num_eval_steps, seed + group.start) for group in self.groups])
         results = self._answers(self.timeout * max(1.0, num_eval_steps / 100))  # a rollout's time per 100 steps
         total = sum(r["num_episodes"] for r in results)
         keys = {k for r in results for k in r if k != "num_episodes"}
@@ -1236,7 +1234,7 @@ class RunRollout:
     seed: int  # the action noise and ManiSkill's auto-resets, from the trainer's RNG
 
     def answer(self, envs: LocalEnvs, agent) -> "RolloutShare":
-        agent.load_state_dict({k: torch.from_numpy(v) for k, v in self.policy.items()})
+        load_policy(agent, self.policy)
         torch.manual_seed(self.seed)
         obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
         buf = Rollout.empty(self.args.num_steps, envs.num_envs, obs_shape, act_shape, envs.device)
@@ -1254,7 +1252,7 @@ class Evaluate:
     seed: int
 
     def answer(self, envs: LocalEnvs, agent) -> dict[str, float]:
-        agent.load_state_dict({k: torch.from_numpy(v) for k, v in self.policy.items()})
+        load_policy(agent, self.policy)
         return envs.evaluate(agent, self.num_eval_steps, self.seed)
 
 
@@ -1310,6 +1308,15 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     finally:
         if envs is not None:
             envs.close()
+
+
+def policy_state(agent) -> dict[str, np.ndarray]:
+    """The agent's weights as numpy arrays, to send to the CPU env workers (see their messages)."""
+    return {k: v.detach().cpu().numpy() for k, v in agent.state_dict().items()}
+
+
+def load_policy(agent, policy: dict[str, np.ndarray]):
+    agent.load_state_dict({k: torch.from_numpy(v) for k, v in policy.items()})
 
 
 # ---------------------------------------------------------------------------- Checkpoints, evaluation outputs and logs
