@@ -458,7 +458,7 @@ def make_learner(args: Args, envs, ckpt: Optional[dict], device) -> Learner:
 
 def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> IterationResult:
     """One iteration: this step's learning rate and mean pull, a rollout, GAE, the PPO update on update_threads torch
-    threads, then the observation statistics; the learner counts it. benchmarks/throughput.py times this function."""
+    threads, then the observation statistics. benchmarks/throughput.py times this very function."""
     agent, optimizer, buf = learner.agent, learner.optimizer, learner.buf
     if args.anneal_lr:  # what a fresh run of this --total-timesteps has at this step
         optimizer.param_groups[0]["lr"] = (1.0 - learner.global_step / args.total_timesteps) * args.learning_rate
@@ -482,7 +482,6 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
     if args.norm_obs:
         agent.obs_norm.update(buf.obs.flatten(0, 1))
     update_time = time.time() - update_start
-    learner.iteration, learner.global_step = learner.iteration + 1, learner.global_step + args.batch_size
     return IterationResult(episode_stats, losses, diverged, mean_l2_coef, rollout_time, update_time)
 
 
@@ -518,6 +517,7 @@ def train(args: Args, run_dir: Path, envs, eval_envs, ckpt: Optional[dict], devi
                         f"was saved (last good checkpoint: {latest_checkpoint(run_dir) or 'none'}); try a lower "
                         "--learning-rate or --reward-scale"
                     )
+                learner.iteration, learner.global_step = iteration, learner.global_step + args.batch_size
                 record.log_iteration(result, episode_stats)
                 if signum is not None:
                     record.stop_with_checkpoint(f"stopped by {signal.Signals(signum).name}", 128 + signum)

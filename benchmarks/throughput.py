@@ -74,6 +74,7 @@ def measure(opts, args, backend: str, device, envs, eval_envs, raw) -> list[dict
         rollout = update = 0.0
         for _ in range(opts.iterations):
             result = ppo.train_iteration(learner, envs, args, update_threads)
+            learner.iteration, learner.global_step = learner.iteration + 1, learner.global_step + args.batch_size
             rollout, update = rollout + result.rollout_time, update + result.update_time
         batch = opts.iterations * args.batch_size
         training_sps = batch / (rollout + update + opts.iterations * eval_share)
