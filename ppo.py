@@ -5,9 +5,8 @@
     python ppo.py --help                          # every flag, documented
     torchrun --standalone --nproc-per-node 4 ppo.py --env-id PickCube-v1 --num-envs 4096   # data-parallel ranks
 
-CleanRL-style, top to bottom: Args, Agent, rollout, GAE, PPO update, evaluation, train, main -- the algorithm; then
-the plumbing: argument checks, the envs (in this process, or a pool of CPU env worker processes), checkpoints and
-logs, torchrun's ranks, signals.
+CleanRL-style, top to bottom: the algorithm (Args, Agent, rollout, GAE, PPO update, evaluation, train, main), then
+the plumbing (checks, envs in this process or in CPU env workers, checkpoints and logs, torchrun's ranks, signals).
 """
 
 import contextlib
@@ -158,15 +157,9 @@ def layer_init(layer, std=2**0.5, bias_const=0.0):
 
 
 def mlp(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
-    return nn.Sequential(
-        layer_init(nn.Linear(in_dim, 256)),
-        nn.Tanh(),
-        layer_init(nn.Linear(256, 256)),
-        nn.Tanh(),
-        layer_init(nn.Linear(256, 256)),
-        nn.Tanh(),
-        layer_init(nn.Linear(256, out_dim), std=out_std),
-    )
+    """Three Tanh hidden layers of 256, then the output layer at out_std."""
+    hidden = [m for width in (in_dim, 256, 256) for m in (layer_init(nn.Linear(width, 256)), nn.Tanh())]
+    return nn.Sequential(*hidden, layer_init(nn.Linear(256, out_dim), std=out_std))
 
 
 class ObsNorm(nn.Module):
@@ -1180,8 +1173,8 @@ class EnvWorkerPool:
                 reply = pipe.recv() if pipe.poll(timeout) else None  # None: it hung or died, as _failure finds
             except (EOFError, OSError):
                 reply = None
-            if reply is None or isinstance(reply, WorkerFailed):
-                raise self._failure(worker, reply and reply.error, timeout)
+            if reply is None or isinstance(reply, EnvWorkerError):  # a worker's exception crosses as its last answer
+                raise self._failure(worker, reply and str(reply), timeout)
             self.pending.discard(worker)
             answers.append(reply)
         return answers
@@ -1216,7 +1209,7 @@ class EnvWorkerPool:
 
 # What the trainer and a worker send each other: numpy arrays, not tensors, which would cross as lasting shared memory.
 # Each command carries what it needs; the worker answers it with its envs and its copy of the policy: the command's
-# result (a Spaces first, once its envs are built), or a WorkerFailed.
+# result (a Spaces first, once its envs are built), or the EnvWorkerError that ends it.
 @dataclass
 class Reset:
     seed: int  # env j of the worker: seed + j
@@ -1278,13 +1271,6 @@ class Spaces:
     action: gym.Space
 
 
-@dataclass
-class WorkerFailed:
-    """A worker's last answer: the error that ended it."""
-
-    error: str
-
-
 @torch.inference_mode()  # ManiSkill steps with many small tensor ops: no autograd bookkeeping for them
 def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     """A CPU env worker: builds its envs, replies with their Spaces, then answers each command until Close; an
@@ -1303,8 +1289,7 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
             pipe.send(message.answer(envs, agent))
     except Exception as e:  # EOFError included: the trainer is gone
         with contextlib.suppress(OSError):
-            pipe.send(WorkerFailed(f"{type(e).__name__}: {e}"))
-
+            pipe.send(EnvWorkerError(f"{type(e).__name__}: {e}"))
     finally:
         if envs is not None:
             envs.close()
