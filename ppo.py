@@ -1059,27 +1059,50 @@ class LocalEnvs:
         self.envs.close()
 
 
-class CPUEnvs(gym.vector.SyncVectorEnv):
-    """A CPU env worker's envs (a ManiSkill instance each), stepped one after another, seen as ManiSkillVectorEnv is."""
+class CPUEnvs:
+    """A CPU env worker's envs (a ManiSkill instance each, numpy in and out), stepped one after another and seen as
+    ManiSkillVectorEnv is: an env whose episode ends is reset in that step. Only ended episodes' infos are merged."""
 
     def __init__(self, env_fns):
-        super().__init__(env_fns, autoreset_mode=gym.vector.AutoresetMode.SAME_STEP)
+        self.envs = [make() for make in env_fns]
+        self.num_envs = len(self.envs)
+        self.single_observation_space, self.single_action_space = (
+            self.envs[0].observation_space,
+            self.envs[0].action_space,
+        )
 
-    def reset(self, seed=None):
-        obs, _ = super().reset(seed=seed)  # env j: seed + j
-        return torch.from_numpy(obs), {}
+    def reset(self, seed: int):
+        obs = [env.reset(seed=seed + j)[0] for j, env in enumerate(self.envs)]  # env j: seed + j
+        return torch.from_numpy(np.asarray(obs, self.single_observation_space.dtype)), {}
 
     def step(self, actions: torch.Tensor):
-        obs, reward, terminated, truncated, info = super().step(actions.numpy())
-        ended, ends = info.get("_final_info"), {}
-        if ended is not None and ended.any():  # SyncVectorEnv reset them in this step: obs holds their new episodes'
-            final_obs = obs.copy()
-            final_obs[ended] = np.stack(info["final_obs"][ended])
-            metrics = info["final_info"]["episode"]
-            episode = {k: torch.from_numpy(v) for k, v in metrics.items() if not k.startswith("_")}
-            ends = dict(final_observation=torch.from_numpy(final_obs), final_info=dict(episode=episode))
-            ends["_final_info"] = torch.from_numpy(ended)
-        return (*map(torch.from_numpy, (obs, reward.astype(np.float32), terminated, truncated)), ends)
+        steps, ended = [], {}
+        for j, (env, action) in enumerate(zip(self.envs, actions.numpy(), strict=True)):
+            step = list(env.step(action))  # obs, reward, terminated, truncated, info
+            if step[2] or step[3]:  # the new episode starts at once; the step's observation was the old one's last
+                ended[j] = step[0], step[4]["episode"]
+                step[0] = env.reset()[0]
+            steps.append(step)
+        obs, reward, terminated, truncated, _ = zip(*steps, strict=True)
+        obs = np.asarray(obs, self.single_observation_space.dtype)
+        ends = {}
+        if ended:
+            final_obs, episode = obs.copy(), {}
+            for j, (last_obs, metrics) in ended.items():
+                final_obs[j] = last_obs
+                for k, v in metrics.items():
+                    episode.setdefault(k, np.zeros(self.num_envs, np.asarray(v).dtype))[j] = v
+            ends = dict(
+                final_observation=torch.from_numpy(final_obs), _final_info=torch.zeros(self.num_envs, dtype=torch.bool)
+            )
+            ends["_final_info"][list(ended)] = True
+            ends["final_info"] = dict(episode={k: torch.from_numpy(v) for k, v in episode.items()})
+        columns = np.asarray(reward, np.float32), np.asarray(terminated, bool), np.asarray(truncated, bool)
+        return (torch.from_numpy(obs), *map(torch.from_numpy, columns), ends)
+
+    def close(self):
+        for env in self.envs:
+            env.close()
 
 
 # --------------------------------------------------------------------------------------------- The CPU env worker pool

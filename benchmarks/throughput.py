@@ -1,6 +1,6 @@
 """The simulator's limit against ppo.py's training speed, for the same task, envs and wrappers.
 
-    python benchmarks/throughput.py --env-id PushCube-v1 [--rounds 5] [--iterations 2] [--raw-steps 200] [-- flags]
+    python benchmarks/throughput.py --env-id PushCube-v1 [--rounds 5] [--iterations 2] [--raw-steps 400] [-- flags]
 
 This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the figures are taken in
 turns, in one process, over envs made alike (ppo.py's own makers, at the preset or the ppo.py flags given): each round
@@ -8,7 +8,8 @@ measures
 
 - raw, the simulator's limit: the CPU envs stepped with random actions in a plain loop, one process per core, each
   with its share of the envs, one torch thread, under torch.inference_mode as ppo.py's env workers step them (on GPU,
-  the envs in this process under inference_mode);
+  the envs in this process under inference_mode); half its steps before the training iterations and half after, so
+  that a drift during the round weighs on both;
 - training: `--iterations` calls of ppo.train_iteration, the function train() calls for each iteration, on a learner
   from ppo.make_learner. Its rollout SPS is the batch over the rollout's time (rollout and GAE), its update the
   seconds of the PPO update. The evaluation train() runs every --eval-freq iterations is timed once and its share,
@@ -37,7 +38,9 @@ def main():
     parser.add_argument("--env-id", default="PushCube-v1")
     parser.add_argument("--rounds", type=int, default=5, help="rounds of raw steps then training iterations")
     parser.add_argument("--iterations", type=int, default=2, help="training iterations per round")
-    parser.add_argument("--raw-steps", type=int, default=200, help="raw steps per env per round")
+    parser.add_argument(
+        "--raw-steps", type=int, default=400, help="raw steps per env per round, half before its iterations, half after"
+    )
     parser.add_argument("ppo_flags", nargs="*", help="extra ppo.py flags (after --)")
     opts = parser.parse_args()
 
@@ -70,12 +73,13 @@ def measure(opts, args, backend: str, device, envs, eval_envs, raw) -> list[dict
     ppo.train_iteration(learner, envs, args, update_threads)
     rounds = []
     for _ in range(opts.rounds):
-        raw_sps = raw.steps(opts.raw_steps)
+        before = raw.steps(opts.raw_steps // 2)
         rollout = update = 0.0
         for _ in range(opts.iterations):
             result = ppo.train_iteration(learner, envs, args, update_threads)
             learner.iteration, learner.global_step = learner.iteration + 1, learner.global_step + args.batch_size
             rollout, update = rollout + result.rollout_time, update + result.update_time
+        raw_sps = 2 / (1 / before + 1 / raw.steps(opts.raw_steps // 2))  # the two halves' steps over their time
         batch = opts.iterations * args.batch_size
         training_sps = batch / (rollout + update + opts.iterations * eval_share)
         rounds.append(
