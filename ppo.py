@@ -74,6 +74,15 @@ class Args:
 
     env_id: str = "PickCube-v1"
     """the ManiSkill task id (some bring settings of their own, printed at the start: ppo.py's TASK_SETTINGS)"""
+    obs_mode: Literal["state", "rgb", "rgbd", "depth", "pointcloud"] = "state"
+    """what the policy sees: the task's state vector, or its cameras' images through a CNN as upstream's ppo_rgb.py
+    (pointcloud: not supported)"""
+    include_state: bool = True
+    """from pixels: the state vector beside the images, as ppo_rgb.py does"""
+    camera_size: Optional[int] = None
+    """from pixels: the cameras' width and height in pixels (default: the task's own, 128 for most)"""
+    render_mode: Optional[str] = None
+    """the envs' render mode for videos (default: rgb_array where videos are recorded; "all" adds the sensor images)"""
     sim_backend: Literal["auto", "gpu", "cpu"] = "auto"
     """simulation backend: auto picks gpu when CUDA is available, else cpu"""
     total_timesteps: int = 10_000_000
@@ -162,6 +171,17 @@ def mlp(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
     return nn.Sequential(*hidden, layer_init(nn.Linear(256, out_dim), std=out_std))
 
 
+def torch_dtype(space: gym.spaces.Box) -> torch.dtype:
+    return getattr(torch, space.dtype.name)  # float32, or uint8 and int16 from pixels
+
+
+def head(in_dim: int, out_dim: int, out_std: float) -> nn.Sequential:
+    """ppo_rgb.py's head over the encoder's features: a ReLU hidden layer of 512, then the output layer at out_std."""
+    return nn.Sequential(
+        layer_init(nn.Linear(in_dim, 512)), nn.ReLU(), layer_init(nn.Linear(512, out_dim), std=out_std)
+    )
+
+
 class ObsNorm(nn.Module):
     """Observations less their running mean, over their running standard deviation, clipped to +-10: positions that
     vary by centimetres come to matter as much as joint angles. Frozen between updates (see `update`)."""
@@ -189,41 +209,100 @@ class ObsNorm(nn.Module):
         self.mean, self.var, self.count = mean, var, self.count + n
 
 
+class PixelEncoder(nn.Module):
+    """Upstream ppo_rgb.py's NatureCNN over the camera images (channels last; rgb scaled to [0, 1], depth to metres),
+    then a linear layer of 256; the state through a linear layer of 256. Both heads share the concatenated features."""
+
+    def __init__(self, parts: gym.spaces.Dict):
+        super().__init__()
+        self.layout = [(k, space.shape, torch_dtype(space), space.dtype.itemsize) for k, space in parts.items()]
+        height, width = next(space.shape[:2] for k, space in parts.items() if k != "state")
+        channels = sum(space.shape[-1] for k, space in parts.items() if k != "state")
+        self.cnn = nn.Sequential(
+            nn.Conv2d(channels, 32, kernel_size=8, stride=4),
+            nn.ReLU(),
+            nn.Conv2d(32, 64, kernel_size=4, stride=2),
+            nn.ReLU(),
+            nn.Conv2d(64, 64, kernel_size=3, stride=1),
+            nn.ReLU(),
+            nn.Flatten(),
+        )
+        with torch.no_grad():
+            flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
+        self.cnn.append(nn.Linear(flat, 256)).append(nn.ReLU())
+        self.state = nn.Linear(parts["state"].shape[0], 256) if "state" in parts.spaces else None
+        self.out_features = 512 if self.state else 256
+
+    def unpack(self, x) -> dict[str, torch.Tensor]:
+        """PackedObservation's rows of bytes back into their parts: rgb, depth and state, each in its own dtype."""
+        parts, start = {}, 0
+        for name, shape, dtype, itemsize in self.layout:
+            size = int(np.prod(shape)) * itemsize
+            parts[name] = x[:, start : start + size].contiguous().view(dtype).view(-1, *shape)
+            start += size
+        return parts
+
+    def forward(self, x, obs_norm):
+        parts = self.unpack(x)
+        images = [parts["rgb"].float() / 255] if "rgb" in parts else []
+        images += [parts["depth"].float() / 1000] if "depth" in parts else []  # ManiSkill's depth is in millimetres
+        features = [self.cnn(torch.cat(images, -1).permute(0, 3, 1, 2))]
+        if self.state is not None:
+            features.append(self.state(obs_norm(parts["state"])))
+        return torch.cat(features, 1)
+
+
 class Agent(nn.Module):
-    """Separate actor and critic MLPs; a Gaussian policy with a state-independent log-std."""
+    """Separate actor and critic MLPs over the state; from pixels, upstream ppo_rgb.py's encoder and heads. A Gaussian
+    policy with a state-independent log-std."""
 
     def __init__(self, envs, norm_obs: bool = False):
         super().__init__()
-        obs_dim = int(np.prod(envs.single_observation_space.shape))
-        act_dim = int(np.prod(envs.single_action_space.shape))
-        self.critic = mlp(obs_dim, 1, out_std=1.0)  # upstream leaves sqrt(2) here; the architecture says 1.0
-        self.actor_mean = mlp(obs_dim, act_dim, out_std=0.01 * np.sqrt(2))
+        parts, act_dim = getattr(envs, "obs_parts", None), int(np.prod(envs.single_action_space.shape))
+        self.encoder = PixelEncoder(parts) if parts else None
+        if parts is None:
+            obs_dim = int(np.prod(envs.single_observation_space.shape))
+            self.critic = mlp(obs_dim, 1, out_std=1.0)  # upstream leaves sqrt(2) here; the architecture says 1.0
+            self.actor_mean = mlp(obs_dim, act_dim, out_std=0.01 * np.sqrt(2))
+        else:
+            self.critic = head(self.encoder.out_features, 1, out_std=2**0.5)
+            self.actor_mean = head(self.encoder.out_features, act_dim, out_std=0.01 * np.sqrt(2))
         self.actor_logstd = nn.Parameter(torch.ones(1, act_dim) * -0.5)
-        self.obs_norm = ObsNorm(obs_dim) if norm_obs else nn.Identity()  # Identity: upstream's weights, as they are
+        state = envs.single_observation_space if parts is None else parts.spaces.get("state")
+        self.obs_norm = ObsNorm(int(np.prod(state.shape))) if norm_obs else nn.Identity()  # Identity: upstream's keys
+
+    def features(self, x) -> torch.Tensor:
+        """What the heads read: the (normalised) state, or the encoder's features of the images and state."""
+        return self.obs_norm(x) if self.encoder is None else self.encoder(x, self.obs_norm)
+
+    def state_of(self, x) -> torch.Tensor:
+        return x if self.encoder is None else self.encoder.unpack(x)["state"]
+
+    def distribution(self, features) -> Normal:
+        action_mean = self.actor_mean(features)
+        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
 
     def get_value(self, x) -> torch.Tensor:
-        return self.critic(self.obs_norm(x))
-
-    def distribution(self, x) -> Normal:
-        action_mean = self.actor_mean(self.obs_norm(x))
-        return Normal(action_mean, torch.exp(self.actor_logstd.expand_as(action_mean)))
+        return self.critic(self.features(x))
 
     def get_action(self, x, deterministic=False) -> torch.Tensor:
         if deterministic:
-            return self.actor_mean(self.obs_norm(x))
-        return self.distribution(x).sample()
+            return self.actor_mean(self.features(x))
+        return self.distribution(self.features(x)).sample()
 
     def get_action_and_value(self, x, action=None):
-        probs = self.distribution(x)
+        features = self.features(x)
+        probs = self.distribution(features)
         if action is None:
             action = probs.sample()
-        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.get_value(x)
+        return action, probs.log_prob(action).sum(1), probs.entropy().sum(1), self.critic(features)
 
 
 # ------------------------------------------------------------------------------------------------------------- Rollout
 @dataclass
 class Rollout:
-    """One iteration's experience, (num_steps, num_envs, ...) tensors on the training device."""
+    """One iteration's experience, (num_steps, num_envs, ...) tensors on the training device; pixel observations stay
+    uint8 (PackedObservation's bytes) until the network reads them."""
 
     obs: torch.Tensor
     actions: torch.Tensor
@@ -234,9 +313,10 @@ class Rollout:
     final_values: torch.Tensor  # V(final observation) of the episode that ended at step t, else 0
 
     @classmethod
-    def empty(cls, num_steps, num_envs, obs_shape, act_shape, device):
-        shapes = [obs_shape, act_shape] + [()] * (len(fields(cls)) - 2)  # obs, actions, then one number a step
-        return cls(*(torch.zeros((num_steps, num_envs, *shape), device=device) for shape in shapes))
+    def empty(cls, num_steps, num_envs, obs_shape, act_shape, device, obs_dtype=torch.float32):
+        shapes = [act_shape] + [()] * (len(fields(cls)) - 2)  # actions, then one number a step
+        obs = torch.zeros((num_steps, num_envs, *obs_shape), dtype=obs_dtype, device=device)
+        return cls(obs, *(torch.zeros((num_steps, num_envs, *shape), device=device) for shape in shapes))
 
 
 class EpisodeStats:
@@ -356,7 +436,8 @@ def ppo_update(agent, optimizer, buf: Rollout, advantages, returns, args: Args) 
         perm = torch.randperm(batch_size, device=b_obs.device)
         for start in range(0, batch_size, minibatch_size):
             mb = perm[start : start + minibatch_size]
-            probs, newvalue = agent.distribution(b_obs[mb]), agent.get_value(b_obs[mb])
+            features = agent.features(b_obs[mb])
+            probs, newvalue = agent.distribution(features), agent.critic(features)
             newlogprob, entropy = probs.log_prob(b_actions[mb]).sum(1), probs.entropy().sum(1)
             mb_adv = b_advantages[mb]
             if args.norm_adv:
@@ -441,7 +522,7 @@ def make_learner(args: Args, envs, ckpt: Optional[dict], device) -> Learner:
             set_rng_state(ckpt["rng"])
     RANKS.start_alike(agent)
     shapes = envs.single_observation_space.shape, envs.single_action_space.shape
-    buf = Rollout.empty(args.num_steps, envs.num_envs, *shapes, device)
+    buf = Rollout.empty(args.num_steps, envs.num_envs, *shapes, device, torch_dtype(envs.single_observation_space))
 
     # a resumed run starts fresh episodes; env i of all the ranks' envs is seeded with seed + step + i
     next_obs = envs.reset(seed=args.seed + global_step + RANKS.rank * envs.num_envs).to(device)
@@ -473,7 +554,7 @@ def train_iteration(learner: Learner, envs, args: Args, update_threads: int) -> 
     losses, diverged = ppo_update(agent, optimizer, buf, advantages, returns, replace(args, mean_l2_coef=mean_l2_coef))
     torch.set_num_threads(rollout_threads)
     if args.norm_obs:
-        agent.obs_norm.update(buf.obs.flatten(0, 1))
+        agent.obs_norm.update(agent.state_of(buf.obs.flatten(0, 1)))
     update_time = time.time() - update_start
     return IterationResult(episode_stats, losses, diverged, mean_l2_coef, rollout_time, update_time)
 
@@ -532,7 +613,7 @@ def main(argv: Optional[list[str]] = None):
             # a Ctrl-C inside a library's import or a worker's start leaves a traceback: it waits for the envs
             with StopSignals(until="once the envs are built") as stop:
                 check_task(args)
-                if args.checkpoint:
+                if args.checkpoint and ckpt is None:  # --evaluate's is read already
                     ckpt = load_checkpoint(args.checkpoint)
                 device = torch.device(f"cuda:{RANKS.local_rank}" if torch.cuda.is_available() and args.cuda else "cpu")
                 RANKS.start(device, args.rank_timeout)
@@ -615,6 +696,8 @@ TASK_SETTINGS = {
     "TwoRobotPickCube-v1": dict(gpu=dict(UPSTREAM_GPU, num_steps=100, total_timesteps=20_000_000)),
 }
 COMPUTED_ARGS = ("batch_size", "minibatch_size", "num_iterations")  # derived by resolve_args
+OBSERVATION_ARGS = ("obs_mode", "include_state", "camera_size")  # a policy's inputs: its checkpoint's on --evaluate
+MIN_CAMERA_SIZE = 36  # NatureCNN's 8x8/4, 4x4/2, 3x3/1 convolutions need 36 pixels
 MAX_EVAL_STEPS = 1000  # the default evaluation's cap: Empty-v1's episodes are 200,000 steps
 CPU_ENV_MEMORY_GB = 0.15  # per CPU env, generously: 16 envs in 2 workers measured 0.035 GB PSS each + 0.3 GB a worker
 
@@ -644,7 +727,8 @@ def parse_command_line(argv: list[str]) -> tuple[Args, str, Optional[dict]]:
     cli = tyro.cli(Args, args=argv)
     signal.signal(signal.SIGPIPE, signal.SIG_IGN)  # Python's own: a dead env worker's pipe raises, not kills
     os.environ.setdefault("GIT_PYTHON_REFRESH", "quiet")  # GitPython, which ManiSkill imports, wants a git executable
-    ckpt = load_checkpoint(cli.resume) if cli.resume else None
+    trained = cli.resume or (cli.checkpoint if cli.evaluate else None)  # the checkpoint whose args count
+    ckpt = load_checkpoint(trained) if trained else None
     args, backend = resolve_args(cli, torch.cuda.is_available(), frozenset(flags_given(argv)), ckpt)
     return args, backend, ckpt
 
@@ -666,6 +750,14 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
             )
         saved = defaults | {"mean_l2_coef": 0.0} | ckpt["args"]  # runs checkpointed before the pull trained without it
         saved = {k: v for k, v in saved.items() if k in defaults}
+    elif cli.evaluate and ckpt is not None:  # the policy sees what it was trained on
+        saved = {k: ckpt.get("args", {}).get(k, defaults[k]) for k in OBSERVATION_ARGS}
+    for k in OBSERVATION_ARGS if saved else []:
+        if k in flags and flags[k] != saved[k]:
+            fail(
+                f"--{k.replace('_', '-')} {flags[k]} contradicts {cli.resume or cli.checkpoint}, whose policy was "
+                f"trained with {saved[k]}; drop the flag"
+            )
     first = defaults | saved | flags  # what picks the backend and the task
     if first["sim_backend"] == "gpu" and not cuda_available:
         fail("--sim-backend gpu needs CUDA, and torch sees no CUDA device; use --sim-backend cpu")
@@ -712,6 +804,14 @@ def check_args(args: Args, backend: str):
         for name in names.split():
             if not ok(getattr(args, name)):
                 fail(f"--{name.replace('_', '-')} must be {what}, got {getattr(args, name)}")
+    if args.obs_mode == "pointcloud":
+        fail("--obs-mode pointcloud is not supported; ppo.py trains from state, rgb, rgbd or depth")
+    if args.camera_size is not None and args.obs_mode == "state":
+        fail("--camera-size sizes the cameras of --obs-mode rgb, rgbd or depth; add one, or drop --camera-size")
+    if args.camera_size is not None and args.camera_size < MIN_CAMERA_SIZE:
+        fail(f"--camera-size must be at least {MIN_CAMERA_SIZE} (NatureCNN's convolutions), got {args.camera_size}")
+    if args.norm_obs and args.obs_mode != "state" and not args.include_state:
+        fail("--norm-obs normalises the state beside the images, and --no-include-state leaves none; drop one")
     if not (0 < args.learning_rate < torch.finfo(torch.float32).max * (1 - 0.9)):  # Adam's first step: lr / 0.1
         fail(f"--learning-rate must be a positive number that float32 can hold, got {args.learning_rate}")
     if args.evaluate and args.checkpoint is None:
@@ -943,11 +1043,10 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         if backend == "gpu" or num_envs == 1:
             env_kwargs, ignore_terminations = env_settings(args, for_eval, record)
             gpu = "physx_cuda" + (f":{RANKS.local_rank}" if RANKS.world > 1 else "")  # under torchrun, this rank's
-            env = make_maniskill_env(
-                args.env_id, num_envs, gpu if backend == "gpu" else "physx_cpu", env_kwargs, record
-            )
+            sim_backend = gpu if backend == "gpu" else "physx_cpu"
+            env = make_maniskill_env(args.env_id, num_envs, sim_backend, env_kwargs, args.include_state, record)
             envs = ManiSkillVectorEnv(env, num_envs, ignore_terminations=ignore_terminations, record_metrics=True)
-            return LocalEnvs(envs, device)
+            return LocalEnvs(envs, device, packed_parts(env))
         # the other ranks of a torchrun job wait while rank 0 evaluates
         max_workers = args.env_workers or (len(os.sched_getaffinity(0)) if for_eval else RANKS.cores())
         workers = env_worker_count(num_envs, max_workers)
@@ -964,9 +1063,11 @@ def make_envs(args: Args, backend: str, num_envs: int, device, for_eval: bool, r
         name = "CPU eval env worker" if for_eval else "CPU env worker"
         env_fns = cpu_env_fns(args, num_envs, for_eval, record)
         return EnvWorkerPool(env_fns, torch_seeds, args.env_worker_timeout, name, args.norm_obs)
-    except (AssertionError, EnvWorkerError) as e:  # a worker reports the env's AssertionError in its words
+    except (AssertionError, ValueError, EnvWorkerError) as e:  # a worker reports the env's error in its words
         if "not in supported modes" in str(e):
             fail(f"--control-mode {args.control_mode} is not supported by {args.env_id} ({e})")
+        if NO_CAMERA in str(e):
+            fail(f"{args.env_id} {NO_CAMERA}: --obs-mode {args.obs_mode} needs one; train it with --obs-mode state")
         raise
 
 
@@ -974,12 +1075,14 @@ def env_settings(args: Args, for_eval: bool, record: Optional[dict]) -> tuple[di
     """gym.make's keyword arguments, and whether terminations are ignored (no partial resets)."""
     ignore_terminations = not (args.eval_partial_reset if for_eval else args.partial_reset)
     env_kwargs = dict(
-        obs_mode="state",
-        render_mode="rgb_array" if record and record.get("save_video", True) else None,
+        obs_mode=args.obs_mode,
+        render_mode=args.render_mode or ("rgb_array" if record and record.get("save_video", True) else None),
         reconfiguration_freq=args.eval_reconfiguration_freq if for_eval else args.reconfiguration_freq,
     )
     if args.control_mode is not None:
         env_kwargs["control_mode"] = args.control_mode
+    if args.camera_size is not None:
+        env_kwargs["sensor_configs"] = dict(width=args.camera_size, height=args.camera_size)
     if not torch.cuda.is_available():
         env_kwargs["render_backend"] = "sapien_cpu"  # what ManiSkill falls back to anyway, minus a warning per env
     elif RANKS.world > 1:
@@ -991,22 +1094,54 @@ def cpu_env_fns(args: Args, num_envs: int, for_eval: bool, record: Optional[dict
     """A maker for each CPU env (one ManiSkill instance each); env i records into record's output_dir/env{i}."""
     env_kwargs, ignore_terminations = env_settings(args, for_eval, record)
     records = [record and dict(record, output_dir=Path(record["output_dir"]) / f"env{i}") for i in range(num_envs)]
-    make = functools.partial(make_cpu_env, env_kwargs, ignore_terminations, env_id=args.env_id)
+    env_args = dict(env_id=args.env_id, include_state=args.include_state)
+    make = functools.partial(make_cpu_env, env_kwargs, ignore_terminations, **env_args)
     return [functools.partial(make, record=env_record) for env_record in records]
 
 
-def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, record: Optional[dict] = None):
-    """A ManiSkill env; `record`: RecordEpisode's arguments (output_dir, save_video, save_trajectory, ...), or None."""
+def make_maniskill_env(env_id, num_envs, sim_backend, env_kwargs, include_state=True, record: Optional[dict] = None):
+    """A ManiSkill env; `record`: RecordEpisode's arguments (output_dir, save_video, save_trajectory, ...), or None.
+    From pixels, its observations are the cameras' images (and the state) packed by PackedObservation."""
     import mani_skill.envs  # noqa: F401  (env worker processes register the tasks too)
-    from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, RecordEpisode
+    from mani_skill.utils.wrappers import FlattenActionSpaceWrapper, FlattenRGBDObservationWrapper, RecordEpisode
 
     env = gym.make(env_id, num_envs=num_envs, sim_backend=sim_backend, **env_kwargs)
+    mode = env_kwargs["obs_mode"]
+    if mode != "state":  # the images of every camera and the state, as ppo_rgb.py has them
+        if not env.observation_space["sensor_data"]:
+            env.close()
+            raise ValueError(f"{env_id} {NO_CAMERA}")
+        env = FlattenRGBDObservationWrapper(env, rgb=mode != "depth", depth=mode != "rgb", state=include_state)
     if isinstance(env.action_space, gym.spaces.Dict):  # two-robot tasks; RecordEpisode samples actions as one array
         env = FlattenActionSpaceWrapper(env)
     if record is not None:
         # a resumed run's videos go on beside the interrupted run's
         env = RecordEpisode(env, video_fps=30, avoid_overwriting_video=True, trajectory_name="trajectory", **record)
-    return env
+    return env if mode == "state" else PackedObservation(env)
+
+
+NO_CAMERA = "has no camera"
+
+
+class PackedObservation(gym.ObservationWrapper):
+    """FlattenRGBDObservationWrapper's parts (rgb, depth, state) as one row of bytes per env, each part's raw bytes in
+    turn: buffers, worker pipes and checkpoints hold pixel observations as they hold states, the images as uint8.
+    `packed_parts` tells the Agent how to unpack them (PixelEncoder.unpack)."""
+
+    def __init__(self, env):
+        super().__init__(env)
+        self.packed_parts = env.unwrapped.single_observation_space
+        size = sum(int(np.prod(space.shape)) * space.dtype.itemsize for space in self.packed_parts.values())
+        self.single_observation_space = gym.spaces.Box(0, 255, (size,), np.uint8)
+        self.observation_space = gym.spaces.Box(0, 255, (env.unwrapped.num_envs, size), np.uint8)
+
+    def observation(self, observation: dict) -> torch.Tensor:
+        return torch.cat([observation[k].flatten(1).contiguous().view(torch.uint8) for k in self.packed_parts], 1)
+
+
+def packed_parts(env) -> Optional[gym.spaces.Dict]:
+    """What PackedObservation packs, or None where the observation is the state."""
+    return env.get_wrapper_attr("packed_parts") if env.has_wrapper_attr("packed_parts") else None
 
 
 def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
@@ -1016,6 +1151,7 @@ def make_cpu_env(env_kwargs, ignore_terminations, **kwargs):
     env = make_maniskill_env(num_envs=1, sim_backend="physx_cpu", env_kwargs=env_kwargs, **kwargs)
     cpu_env = CPUGymWrapper(env, ignore_terminations=ignore_terminations, record_metrics=True)
     cpu_env.action_space = env.action_space  # it shows the unwrapped env's, unflattened, though it steps through env
+    cpu_env.observation_space = env.get_wrapper_attr("single_observation_space")  # the packed one, from pixels
     return cpu_env
 
 
@@ -1038,8 +1174,8 @@ class LocalEnvs:
     """Envs stepped in this process as ManiSkillVectorEnv has them (torch in and out; `final_observation`, `final_info`
     and `_final_info` at an episode's end): GPU envs, one CPU env, or a CPU env worker's share (CPUEnvs)."""
 
-    def __init__(self, envs, device):
-        self.envs, self.device, self.num_envs = envs, device, envs.num_envs
+    def __init__(self, envs, device, obs_parts: Optional[gym.spaces.Dict] = None):
+        self.envs, self.device, self.num_envs, self.obs_parts = envs, device, envs.num_envs, obs_parts
         self.single_observation_space = envs.single_observation_space
         self.single_action_space = envs.single_action_space
 
@@ -1065,7 +1201,7 @@ class CPUEnvs:
 
     def __init__(self, env_fns):
         self.envs = [make() for make in env_fns]
-        self.num_envs = len(self.envs)
+        self.num_envs, self.obs_parts = len(self.envs), packed_parts(self.envs[0])
         self.single_observation_space, self.single_action_space = (
             self.envs[0].observation_space,
             self.envs[0].action_space,
@@ -1144,6 +1280,7 @@ class EnvWorkerPool:
             self.close()
             raise
         self.single_observation_space, self.single_action_space = spaces.observation, spaces.action
+        self.obs_parts = spaces.obs_parts
 
     def reset(self, seed: int) -> torch.Tensor:
         self._send([Reset(seed + group.start) for group in self.groups])  # env i: seed + i
@@ -1182,12 +1319,24 @@ class EnvWorkerPool:
                 raise self._failure(worker, None)
 
     def _send(self, messages: list):
-        for worker, message in enumerate(messages):
+        """Each message from a thread of its own: a stopped worker, whose pipe fills, fails after the timeout."""
+        lost = []  # workers whose end of the pipe is gone: they died
+
+        def deliver(worker, message):
             try:
                 self.pipes[worker].send(message)
-            except OSError:  # its end of the pipe is gone: it died
-                raise self._failure(worker, None) from None
+            except OSError:
+                lost.append(worker)
+
+        threads = [threading.Thread(target=deliver, args=sent, daemon=True) for sent in enumerate(messages)]
+        for thread in threads:
+            thread.start()
+        deadline = time.monotonic() + self.timeout
+        for worker, thread in enumerate(threads):
+            thread.join(max(0.0, deadline - time.monotonic()))
             self.pending.add(worker)
+            if thread.is_alive() or worker in lost:
+                raise self._failure(worker, None)
 
     def _answers(self, timeout: Optional[float] = None) -> list:
         timeout, answers = timeout or self.timeout, []
@@ -1252,8 +1401,10 @@ class RunRollout:
     def answer(self, envs: LocalEnvs, agent) -> "RolloutShare":
         load_policy(agent, self.policy)
         torch.manual_seed(self.seed)
-        obs_shape, act_shape = envs.single_observation_space.shape, envs.single_action_space.shape
-        buf = Rollout.empty(self.args.num_steps, envs.num_envs, obs_shape, act_shape, envs.device)
+        obs_space, act_shape = envs.single_observation_space, envs.single_action_space.shape
+        buf = Rollout.empty(
+            self.args.num_steps, envs.num_envs, obs_space.shape, act_shape, envs.device, torch_dtype(obs_space)
+        )
         next_obs, next_done = torch.from_numpy(self.next_obs), torch.from_numpy(self.next_done)
         next_obs, next_done, stats = envs.rollout(agent, buf, next_obs, next_done, self.args)
         columns = {f.name: getattr(buf, f.name).numpy() for f in fields(buf)}
@@ -1292,6 +1443,7 @@ class RolloutShare:
 class Spaces:
     observation: gym.Space
     action: gym.Space
+    obs_parts: Optional[gym.spaces.Dict]  # see PackedObservation
 
 
 @torch.inference_mode()  # ManiSkill steps with many small tensor ops: no autograd bookkeeping for them
@@ -1305,9 +1457,10 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
     envs = None
     try:
-        envs = LocalEnvs(CPUEnvs(env_fns), torch.device("cpu"))
+        cpu_envs = CPUEnvs(env_fns)
+        envs = LocalEnvs(cpu_envs, torch.device("cpu"), cpu_envs.obs_parts)
         agent = Agent(envs, norm_obs)  # the copy of the policy, made once: making it draws from the RNG
-        pipe.send(Spaces(envs.single_observation_space, envs.single_action_space))
+        pipe.send(Spaces(envs.single_observation_space, envs.single_action_space, envs.obs_parts))
         while not isinstance(message := pipe.recv(), Close):
             pipe.send(message.answer(envs, agent))
     except Exception as e:  # EOFError included: the trainer is gone

@@ -218,3 +218,24 @@ def test_an_eval_worker_that_dies_between_evaluations_stops_the_run_within_an_it
     assert stopped.exit_time - victim["time"] < 20, "more than an iteration (~1 s) and the checkpoint"
     assert stopped.last_ckpt["iteration"] == stopped.completed >= 2
     assert stopped.survivors == []
+
+
+@pytest.mark.slow
+def test_a_stopped_idle_eval_worker_fails_the_next_send_within_the_timeout(tmp_path):
+    """A SIGSTOPped worker reads nothing, so the policy sent to it (over a megabyte, more than its pipe holds) would
+    wait forever: the send gives up after --env-worker-timeout, as waiting for an answer does."""
+    victim = {}
+
+    def stop_an_eval_worker(live: LiveRun):
+        live.wait_for("iter 1/", timeout=180)
+        workers = sorted(live.env_workers(), key=lambda p: p.create_time())
+        assert len(workers) == 4, workers  # 2 training, then 2 eval workers
+        victim["pid"] = workers[-1].pid
+        workers[-1].suspend()
+        return 2
+
+    args = LONG_ARGS + ["--num-eval-envs", "2", "--eval-freq", "3", "--env-worker-timeout", "5"]
+    stopped = stopped_run(tmp_path, args, stop_an_eval_worker)
+    assert_clean_stop(stopped, 1, f"CPU eval env worker 1 (pid {victim['pid']}) did not answer within 5s")
+    assert stopped.completed == 3, "the evaluation before iteration 4 is the first send to the stopped worker"
+    assert_no_survivors(stopped)

@@ -1,0 +1,235 @@
+"""Training from pixels (--obs-mode rgb/rgbd/depth): the packed observation, the encoder and heads as upstream's
+ppo_rgb.py, the refusals, and a tiny camera's run through CPU env workers, checkpoints, --evaluate and --resume."""
+
+import json
+import math
+from types import SimpleNamespace
+
+import gymnasium as gym
+import numpy as np
+import pytest
+import torch
+import torch.nn as nn
+from conftest import assert_user_error, run_ppo, single_run_dir
+
+import ppo
+
+CAMERA = 36  # the smallest image NatureCNN takes: the fastest to render
+PARTS = gym.spaces.Dict(
+    state=gym.spaces.Box(-np.inf, np.inf, (5,), np.float32),
+    rgb=gym.spaces.Box(0, 255, (CAMERA, CAMERA, 6), np.uint8),  # two cameras' channels, as FlattenRGBD stacks them
+    depth=gym.spaces.Box(-(2**15), 2**15 - 1, (CAMERA, CAMERA, 2), np.int16),
+)
+
+
+class FakePixelEnv(gym.Env):
+    """What FlattenRGBDObservationWrapper leaves: a dict of batched tensors, and the base env's space for them."""
+
+    def __init__(self, parts=PARTS, num_envs=3):
+        self.single_observation_space, self.num_envs = parts, num_envs
+        self.observation_space = parts
+        self.action_space = gym.spaces.Box(-1, 1, (4,), np.float32)
+
+
+def sample(parts=PARTS, n=3, seed=0) -> dict:
+    rng = np.random.default_rng(seed)
+    out = {}
+    for k, space in parts.items():
+        if space.dtype == np.float32:
+            out[k] = torch.from_numpy(rng.standard_normal((n, *space.shape), dtype=np.float32))
+        else:
+            out[k] = torch.from_numpy(rng.integers(0, 200, (n, *space.shape)).astype(space.dtype))
+    return out
+
+
+def pixel_envs(parts=PARTS):
+    packed = ppo.PackedObservation(FakePixelEnv(parts))
+    return packed, gym.spaces.Box(-1, 1, (4,), np.float32)
+
+
+def test_packed_observation_unpacks_to_the_same_parts():
+    packed, _ = pixel_envs()
+    obs = sample()
+    row = packed.observation(obs)
+    assert row.dtype == torch.uint8 and row.shape == (3, packed.single_observation_space.shape[0])
+    assert packed.single_observation_space.shape[0] == 5 * 4 + CAMERA * CAMERA * (6 + 2 * 2)
+    parts = ppo.PixelEncoder(packed.packed_parts).unpack(row)
+    assert list(parts) == ["state", "rgb", "depth"]
+    for k, v in obs.items():
+        assert parts[k].dtype == v.dtype and torch.equal(parts[k], v)
+
+
+def agent_for(parts, norm_obs=False):
+    packed, action_space = pixel_envs(parts)
+    envs = SimpleNamespace(
+        single_observation_space=packed.single_observation_space,
+        single_action_space=action_space,
+        obs_parts=packed.packed_parts,
+    )
+    torch.manual_seed(0)
+    return ppo.Agent(envs, norm_obs), packed
+
+
+def test_encoder_is_nature_cnn_with_a_state_layer_and_upstreams_heads():
+    agent, _ = agent_for(PARTS)
+    convs = [m for m in agent.encoder.cnn if isinstance(m, nn.Conv2d)]
+    assert [(c.in_channels, c.out_channels, c.kernel_size, c.stride) for c in convs] == [
+        (8, 32, (8, 8), (4, 4)),  # 6 rgb channels of two cameras and their 2 depth channels
+        (32, 64, (4, 4), (2, 2)),
+        (64, 64, (3, 3), (1, 1)),
+    ]
+    fc = [m for m in agent.encoder.cnn if isinstance(m, nn.Linear)]
+    assert [(f.in_features, f.out_features) for f in fc] == [(64, 256)]  # 36 px leave 1x1x64
+    assert (agent.encoder.state.in_features, agent.encoder.state.out_features) == (5, 256)
+    for net, out_dim in ((agent.critic, 1), (agent.actor_mean, 4)):
+        linears = [m for m in net if isinstance(m, nn.Linear)]
+        assert [(m.in_features, m.out_features) for m in linears] == [(512, 512), (512, out_dim)]
+        assert all(torch.count_nonzero(m.bias) == 0 for m in linears)
+    out = dict(critic=2**0.5, actor_mean=0.01 * 2**0.5)  # upstream's gains; the state path keeps 1.0 for the critic
+    for name, gain in out.items():
+        weight = getattr(agent, name)[-1].weight.detach().double()
+        assert torch.allclose(weight @ weight.T, gain**2 * torch.eye(weight.shape[0], dtype=torch.float64), atol=1e-6)
+
+
+def test_without_state_the_heads_read_the_images_alone():
+    parts = gym.spaces.Dict(rgb=PARTS["rgb"])
+    agent, packed = agent_for(parts)
+    assert agent.encoder.state is None and agent.encoder.out_features == 256
+    assert agent.critic[0].in_features == 256
+    value = agent.get_value(packed.observation(sample(parts)))
+    assert value.shape == (3, 1) and torch.isfinite(value).all()
+
+
+def test_norm_obs_normalises_the_state_part_only():
+    agent, packed = agent_for(PARTS, norm_obs=True)
+    assert agent.obs_norm.mean.shape == (5,)
+    obs = packed.observation(sample())
+    agent.obs_norm.update(agent.state_of(obs))
+    assert agent.obs_norm.count == 3
+    assert torch.allclose(agent.obs_norm.mean, sample()["state"].mean(0))
+
+
+def test_images_scale_to_unit_range_and_depth_to_metres():
+    agent, packed = agent_for(PARTS)
+    seen = {}
+    agent.encoder.cnn[0].register_forward_hook(lambda m, inputs, out: seen.update(x=inputs[0]))
+    obs = sample()
+    agent.get_value(packed.observation(obs))
+    images = seen["x"].permute(0, 2, 3, 1)
+    assert torch.allclose(images[..., :6], obs["rgb"].float() / 255)
+    assert torch.allclose(images[..., 6:], obs["depth"].float() / 1000)
+
+
+# ------------------------------------------------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    "extra, words",
+    [
+        (["--obs-mode", "pointcloud"], ["--obs-mode pointcloud is not supported", "state, rgb, rgbd or depth"]),
+        (["--camera-size", "64"], ["--camera-size", "--obs-mode rgb"]),
+        (["--obs-mode", "rgb", "--camera-size", "32"], ["--camera-size must be at least 36", "got 32"]),
+        (["--obs-mode", "rgb", "--no-include-state", "--norm-obs"], ["--norm-obs", "--no-include-state"]),
+    ],
+)
+def test_pixel_flags_that_cannot_work_are_refused_before_any_env(tmp_path, extra, words):
+    result = run_ppo(["--env-id", "PushCube-v1", "--sim-backend", "cpu", *extra], tmp_path, timeout=60)
+    assert_user_error(result, *words)
+    assert not (tmp_path / "runs").exists()
+
+
+def test_an_unknown_obs_mode_gets_tyros_choice_error(tmp_path):
+    result = run_ppo(["--obs-mode", "sepia"], tmp_path, timeout=60)
+    assert result.returncode == 2, result.describe()
+    assert "sepia" in result.stderr and "rgbd" in result.stderr and "Traceback" not in result.stderr
+
+
+# ------------------------------------------------------------------------------------------------ a tiny camera's run
+RGB = (
+    f"--env-id PushCube-v1 --sim-backend cpu --obs-mode rgb --camera-size {CAMERA} --num-envs 2 --env-workers 2 "
+    "--num-steps 20 --num-minibatches 2 --update-epochs 1 --num-eval-envs 2 --eval-freq 1 --total-timesteps 80 "
+    "--no-capture-video --seed 2"
+).split()
+
+
+@pytest.fixture(scope="module")
+def rgb_run(tmp_path_factory):
+    cwd = tmp_path_factory.mktemp("rgb_run")
+    result = run_ppo(RGB + ["--exp-name", "rgb"], cwd, timeout=400)
+    assert result.returncode == 0, result.describe()
+    return cwd, result
+
+
+@pytest.mark.slow
+def test_rgb_trains_in_env_workers_and_checkpoints_its_observations(rgb_run):
+    cwd, result = rgb_run
+    assert "iter 2/2" in result.stdout
+    ckpt = torch.load(cwd / "runs/rgb/final_ckpt.pt", weights_only=True)
+    assert {k: ckpt["args"][k] for k in ppo.OBSERVATION_ARGS} == dict(
+        obs_mode="rgb", include_state=True, camera_size=CAMERA
+    )
+    assert any(k.startswith("encoder.cnn.") for k in ckpt["agent"])
+    assert ckpt["obs_shape"][0] > CAMERA * CAMERA * 3  # the image's bytes, then the state's
+
+
+@pytest.mark.slow
+def test_evaluate_takes_the_observation_mode_from_the_checkpoint(rgb_run):
+    cwd, _ = rgb_run
+    args = ["--evaluate", "--checkpoint", "runs/rgb/final_ckpt.pt", "--env-id", "PushCube-v1", "--sim-backend", "cpu"]
+    result = run_ppo(args + ["--num-eval-envs", "2", "--no-save-trajectory"], cwd, timeout=300)
+    assert result.returncode == 0, result.describe()
+    metrics = json.loads((cwd / "runs/rgb/final_ckpt.eval.json").read_text())
+    assert metrics["num_episodes"] == 2 and not math.isnan(metrics["success_once"])
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize(
+    "command",
+    [
+        ["--evaluate", "--checkpoint", "runs/rgb/final_ckpt.pt", "--obs-mode", "state"],
+        ["--resume", "runs/rgb/final_ckpt.pt", "--total-timesteps", "200", "--obs-mode", "depth"],
+        ["--resume", "runs/rgb/final_ckpt.pt", "--total-timesteps", "200", "--camera-size", "48"],
+    ],
+)
+def test_a_contradicting_observation_flag_is_refused_in_one_line(rgb_run, command):
+    cwd, _ = rgb_run
+    result = run_ppo(command, cwd, timeout=60)
+    assert_user_error(result, "contradicts runs/rgb/final_ckpt.pt", "drop the flag")
+
+
+@pytest.mark.slow
+def test_rgbd_in_one_process_without_state(tmp_path):
+    """One env: ManiSkillVectorEnv in the trainer, as on GPU; depth and rgb stacked, no state beside them."""
+    args = (
+        f"--env-id PushCube-v1 --sim-backend cpu --obs-mode rgbd --no-include-state --camera-size {CAMERA} "
+        "--num-envs 1 --num-eval-envs 1 --num-steps 20 --num-minibatches 1 --update-epochs 1 --total-timesteps 40 "
+        "--no-capture-video"
+    ).split()
+    result = run_ppo(args, tmp_path, timeout=300)
+    assert result.returncode == 0, result.describe()
+    ckpt = torch.load(single_run_dir(tmp_path) / "final_ckpt.pt", weights_only=True)
+    assert ckpt["agent"]["encoder.cnn.0.weight"].shape[1] == 4  # 3 rgb channels and 1 depth
+    assert "encoder.state.weight" not in ckpt["agent"]
+
+
+@pytest.fixture(scope="module")
+def no_camera_task() -> str:
+    """PushCube-v1 without its camera, registered in this process."""
+    from mani_skill.envs.tasks.tabletop.push_cube import PushCubeEnv
+    from mani_skill.utils.registration import register_env
+
+    @register_env("NoCameraPushCube-v1", max_episode_steps=50)
+    class NoCameraPushCube(PushCubeEnv):
+        @property
+        def _default_sensor_configs(self):
+            return []
+
+    return "NoCameraPushCube-v1"
+
+
+def test_a_task_without_a_camera_is_refused_in_one_line(no_camera_task, capsys):
+    cli = ppo.Args(env_id=no_camera_task, sim_backend="cpu", obs_mode="rgb", num_envs=1, num_minibatches=1)
+    args, backend = ppo.resolve_args(cli, cuda_available=False)
+    with pytest.raises(SystemExit) as stop:
+        ppo.make_envs(args, backend, 1, torch.device("cpu"), for_eval=False)
+    assert stop.value.code == 1
+    line = capsys.readouterr().err.strip().splitlines()[-1]
+    assert line == f"error: {no_camera_task} has no camera: --obs-mode rgb needs one; train it with --obs-mode state"
