@@ -673,6 +673,11 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 # (docs/design.md, "The CPU preset"); lavapipe's ~0.1 s a frame would make eval videos most of a CPU run.
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01, capture_video=False)
+# From pixels, over the task's entry and the preset: on GPU ppo_rgb.py's examples.sh (not run here); on CPU, where
+# lavapipe renders, 64 px cameras train 1.4x as fast as 128 (docs/design.md, "Pixels").
+PIXEL_DEFAULTS = dict(
+    gpu=dict(num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8), cpu=dict(camera_size=64)
+)
 # Per-task values over the backend's preset; a flag given wins. CPU: measured here (docs/design.md, "Results across
 # tasks on CPU"). GPU: upstream's examples.sh (PushCube-v1, PushT-v1's reward scale: its baselines.sh), not run here.
 UPSTREAM_GPU = dict(num_envs=1024, update_epochs=8)
@@ -735,8 +740,9 @@ def parse_command_line(argv: list[str]) -> tuple[Args, str, Optional[dict]]:
 
 def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optional[dict] = None) -> tuple[Args, str]:
     """Each field takes the first value, other than None, of: the command line (a flag in `given`, or a value other
-    than the default), the checkpoint's args on --resume, the task's entry in TASK_SETTINGS, the backend's preset, the
-    dataclass default. Then the sizes are derived and bad values refused, before any env exists."""
+    than the default), the checkpoint's args on --resume, from pixels PIXEL_DEFAULTS, the task's entry in
+    TASK_SETTINGS, the backend's preset, the dataclass default. Then the sizes are derived and bad values refused,
+    before any env exists."""
     defaults = {f.name: f.default for f in fields(Args) if f.name not in COMPUTED_ARGS}
     flags = {k: getattr(cli, k) for k, default in defaults.items() if k in given or getattr(cli, k) != default}
     saved = {}
@@ -773,9 +779,12 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
     cpu_envs = cpu_default_num_envs(first["num_eval_envs"]) * RANKS.nodes  # --num-envs counts every rank's envs
     preset = dict(GPU_DEFAULTS) if backend == "gpu" else dict(CPU_DEFAULTS, num_envs=cpu_envs)
     task = TASK_SETTINGS.get(first["env_id"], {}).get(backend, {})
-    layers = dict(flag=flags, checkpoint=saved, task=task, preset=preset, default=defaults)
+    pixels = PIXEL_DEFAULTS[backend] if first["obs_mode"] != "state" else {}  # over the task's state-tuned entry
+    layers = dict(flag=flags, checkpoint=saved, pixels=pixels, task=task, preset=preset, default=defaults)
     source = {k: next((name for name, got in layers.items() if got.get(k) is not None), "default") for k in defaults}
     args = Args(**{k: layers[source[k]][k] for k in defaults})
+    if args.obs_mode != "state" and not args.include_state and source["norm_obs"] != "flag":
+        args.norm_obs = False  # a task entry's normalisation is the state's, and there is none
     if cli.resume:
         args.checkpoint = None  # the resumed run's --checkpoint only started it
     check_args(args, backend)
@@ -783,8 +792,9 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
     applied = {
         name: ", ".join(f"{k}={v}" for k, v in layer.items() if source[k] == name) for name, layer in layers.items()
     }
-    if applied["preset"] or applied["task"]:
+    if applied["preset"] or applied["task"] or applied["pixels"]:
         own = f"; {args.env_id}'s own: {applied['task']}" if applied["task"] else ""
+        own += f"; from pixels: {applied['pixels']}" if applied["pixels"] else ""
         print(f"{backend.upper()} simulation preset: {applied['preset'] or 'none'}{own}")
     if cli.resume:
         changed = ", ".join(f"{k}={v}" for k, v in flags.items() if k != "resume")

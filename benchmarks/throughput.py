@@ -1,15 +1,16 @@
 """The simulator's limit against ppo.py's training speed, for the same task, envs and wrappers.
 
-    python benchmarks/throughput.py --env-id PushCube-v1 [--rounds 5] [--iterations 2] [--raw-steps 400] [-- flags]
+    python benchmarks/throughput.py --env-id PushCube-v1 [--obs-mode rgb] [--rounds 5] [--iterations 2]
+        [--raw-steps 400] [-- ppo.py flags]
 
 This machine's speed drifts by 20-40% within minutes, more than the effects measured, so the figures are taken in
 turns, in one process, over envs made alike (ppo.py's own makers, at the preset or the ppo.py flags given): each round
 measures
 
-- raw, the simulator's limit: the CPU envs stepped with random actions in a plain loop, one process per core, each
-  with its share of the envs, one torch thread, under torch.inference_mode as ppo.py's env workers step them (on GPU,
-  the envs in this process under inference_mode); half its steps before the training iterations and half after, so
-  that a drift during the round weighs on both;
+- raw, the simulator's limit (from pixels, its cameras rendering): the CPU envs stepped with random actions in a
+  plain loop, one process per core, each with its share of the envs, one torch thread, under torch.inference_mode as
+  ppo.py's env workers step them (on GPU, the envs in this process under inference_mode); half its steps before the
+  training iterations and half after, so that a drift during the round weighs on both;
 - training: `--iterations` calls of ppo.train_iteration, the function train() calls for each iteration, on a learner
   from ppo.make_learner. Its rollout SPS is the batch over the rollout's time (rollout and GAE), its update the
   seconds of the PPO update. The evaluation train() runs every --eval-freq iterations is timed once and its share,
@@ -36,6 +37,7 @@ import ppo  # noqa: E402
 def main():
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--env-id", default="PushCube-v1")
+    parser.add_argument("--obs-mode", default="state", help="ppo.py's --obs-mode: state, rgb, rgbd or depth")
     parser.add_argument("--rounds", type=int, default=5, help="rounds of raw steps then training iterations")
     parser.add_argument("--iterations", type=int, default=2, help="training iterations per round")
     parser.add_argument(
@@ -46,7 +48,7 @@ def main():
 
     import tyro
 
-    argv = ["--env-id", opts.env_id, *opts.ppo_flags]
+    argv = ["--env-id", opts.env_id, "--obs-mode", opts.obs_mode, *opts.ppo_flags]
     args, backend = ppo.resolve_args(tyro.cli(ppo.Args, args=argv), torch.cuda.is_available(), ppo.flags_given(argv))
     ppo.check_task(args)  # as main() does: whole episodes unless --num-eval-steps is given
     device = torch.device("cuda" if backend == "gpu" else "cpu")

@@ -3,6 +3,11 @@ ppo_rgb.py, the refusals, and a tiny camera's run through CPU env workers, check
 
 import json
 import math
+import os
+import shlex
+import signal
+import subprocess
+import sys
 from types import SimpleNamespace
 
 import gymnasium as gym
@@ -10,7 +15,16 @@ import numpy as np
 import pytest
 import torch
 import torch.nn as nn
-from conftest import assert_user_error, run_ppo, single_run_dir
+from conftest import (
+    PPO_PATH,
+    assert_clean_stop,
+    assert_no_survivors,
+    assert_user_error,
+    num_worker_processes,
+    run_ppo,
+    single_run_dir,
+    stopped_run,
+)
 
 import ppo
 
@@ -118,6 +132,33 @@ def test_images_scale_to_unit_range_and_depth_to_metres():
     images = seen["x"].permute(0, 2, 3, 1)
     assert torch.allclose(images[..., :6], obs["rgb"].float() / 255)
     assert torch.allclose(images[..., 6:], obs["depth"].float() / 1000)
+
+
+# ------------------------------------------------------------------------------------------------------- flags
+UPSTREAM_RGB = [  # ppo_rgb.py's commands in upstream's examples.sh, spelled as there
+    '--env_id="PushCube-v1" --num_envs=256 --update_epochs=8 --num_minibatches=8 --total_timesteps=1_000_000 '
+    "--eval_freq=10 --num-steps=20",
+    '--env_id="PickCube-v1" --num_envs=256 --update_epochs=8 --num_minibatches=8 --total_timesteps=10_000_000',
+    '--env_id="AnymalC-Reach-v1" --num_envs=256 --update_epochs=8 --num_minibatches=32 --total_timesteps=10_000_000 '
+    "--num-steps=200 --num-eval-steps=200 --gamma=0.99 --gae_lambda=0.95",
+    '--env_id="MS-AntWalk-v1" --num_envs=256 --update_epochs=8 --num_minibatches=32 --total_timesteps=5_000_000 '
+    '--eval_freq=15 --num_eval_steps=1000 --num_steps=200 --gamma=0.97 --no-include-state --render_mode="rgb_array" '
+    "--ent_coef=1e-3",
+]
+
+
+@pytest.mark.parametrize("command", UPSTREAM_RGB, ids=lambda c: c.split('"')[1])
+def test_upstreams_ppo_rgb_commands_parse_with_obs_mode_rgb(command):
+    import tyro
+
+    argv = shlex.split(command) + ["--obs-mode", "rgb"]
+    cli = tyro.cli(ppo.Args, args=argv)
+    args, backend = ppo.resolve_args(cli, cuda_available=True, given=frozenset(ppo.flags_given(argv)))
+    assert backend == "gpu" and args.obs_mode == "rgb"
+    assert args.include_state == ("--no-include-state" not in argv)
+    for name, value in (token[2:].split("=") for token in argv if "=" in token):
+        got = getattr(args, name.replace("-", "_"))
+        assert got == type(got)(value), (name, got, value)
 
 
 # ------------------------------------------------------------------------------------------------------- bad input
@@ -233,3 +274,79 @@ def test_a_task_without_a_camera_is_refused_in_one_line(no_camera_task, capsys):
     assert stop.value.code == 1
     line = capsys.readouterr().err.strip().splitlines()[-1]
     assert line == f"error: {no_camera_task} has no camera: --obs-mode rgb needs one; train it with --obs-mode state"
+
+
+def test_a_task_entrys_norm_obs_yields_to_no_include_state():
+    """PokeCube-v1's CPU entry normalises the state; from images alone there is none to normalise."""
+    args, _ = ppo.resolve_args(ppo.Args(env_id="PokeCube-v1", obs_mode="rgb"), cuda_available=False)
+    assert args.norm_obs is True
+    args, _ = ppo.resolve_args(
+        ppo.Args(env_id="PokeCube-v1", obs_mode="rgb", include_state=False), cuda_available=False
+    )
+    assert args.norm_obs is False
+
+
+@pytest.mark.slow
+def test_rgb_evaluation_records_a_video_and_a_trajectory(rgb_run):
+    cwd, _ = rgb_run
+    args = ["--evaluate", "--checkpoint", "runs/rgb/final_ckpt.pt", "--env-id", "PushCube-v1", "--sim-backend", "cpu"]
+    result = run_ppo(args + ["--num-eval-envs", "1", "--capture-video"], cwd, timeout=300)
+    assert result.returncode == 0, result.describe()
+    test_videos = cwd / "runs/rgb/test_videos"
+    assert (test_videos / "trajectory.h5").is_file() and list(test_videos.glob("*.mp4")), result.describe()
+
+
+@pytest.mark.slow
+def test_rgb_under_torchrun_with_two_ranks(tmp_path):
+    torchrun = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2", str(PPO_PATH)]
+    args = RGB + ["--num-envs", "4", "--total-timesteps", "160", "--exp-name", "ddp"]  # the later flags win
+    proc = subprocess.run(
+        [*torchrun, *args], cwd=tmp_path, stdin=subprocess.DEVNULL, capture_output=True, text=True, timeout=400
+    )
+    assert proc.returncode == 0, proc.stdout[-3000:] + proc.stderr[-3000:]
+    ckpt = torch.load(tmp_path / "runs/ddp/final_ckpt.pt", weights_only=True)
+    assert ckpt["ranks"] == 2 and ckpt["global_step"] == 160 and ckpt["args"]["obs_mode"] == "rgb"
+
+
+RGB_LONG = RGB + ["--num-eval-envs", "1", "--total-timesteps", "100000", "--eval-freq", "1000"]  # 2 workers, no more
+
+
+def signalled_rgb_run(cwd, action):
+    def act(live):
+        live.wait_for("iter 2/", timeout=300)
+        workers = num_worker_processes(live)
+        action(live, workers)
+        return len(workers)
+
+    return stopped_run(cwd, RGB_LONG, act, timeout=120)
+
+
+@pytest.mark.slow
+def test_an_rgb_run_stops_on_ctrl_c_with_its_checkpoint(tmp_path):
+    stopped = signalled_rgb_run(tmp_path, lambda live, _: os.killpg(live.proc.pid, signal.SIGINT))
+    assert_clean_stop(stopped, 130, "stopped by SIGINT")
+    assert_no_survivors(stopped)
+    assert stopped.last_ckpt["args"]["obs_mode"] == "rgb" and stopped.last_ckpt["iteration"] == stopped.completed
+
+
+@pytest.mark.slow
+def test_a_killed_rgb_env_worker_stops_the_run_with_its_checkpoint(tmp_path):
+    stopped = signalled_rgb_run(tmp_path, lambda _, workers: workers[1].kill())
+    assert_clean_stop(stopped, 1, "CPU env worker 1", "died with exit code -9")
+    assert_no_survivors(stopped)
+
+
+def test_pixel_presets_are_ppo_rgbs_on_gpu_and_64_px_cameras_on_cpu(capsys):
+    args, _ = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", obs_mode="rgb"), cuda_available=True)
+    assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (256, 20, 8, 8)  # not 2048
+    assert args.camera_size is None  # the task's own
+    assert (
+        capsys.readouterr()
+        .out.splitlines()[-1]
+        .endswith("; from pixels: num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8")
+    )
+    args, _ = ppo.resolve_args(ppo.Args(env_id="PullCube-v1", obs_mode="rgb"), cuda_available=False)
+    assert args.camera_size == 64 and (args.num_steps, args.update_epochs) == (100, 8)
+    assert "camera_size=64" in capsys.readouterr().out.splitlines()[-1]
+    args, _ = ppo.resolve_args(ppo.Args(env_id="PullCube-v1"), cuda_available=False)
+    assert args.camera_size is None
