@@ -1,4 +1,4 @@
-"""Single-file PPO for ManiSkill3 state-based tasks, on GPU (physx_cuda) or CPU (physx_cpu) simulation.
+"""Single-file PPO for ManiSkill3 tasks, from state or cameras, on GPU (physx_cuda) or CPU (physx_cpu) simulation.
 
     python ppo.py --env-id PickCube-v1            # train
     python ppo.py --evaluate --checkpoint runs/<run>/final_ckpt.pt
@@ -80,7 +80,7 @@ class Args:
     include_state: bool = True
     """from pixels: the state vector beside the images, as ppo_rgb.py does"""
     camera_size: Optional[int] = None
-    """from pixels: the cameras' width and height in pixels (default: the task's own, 128 for most)"""
+    """from pixels: the cameras' width and height in pixels (default: 64 on CPU; on GPU the task's own, mostly 128)"""
     render_mode: Optional[str] = None
     """the envs' render mode for videos (default: rgb_array where videos are recorded; "all" adds the sensor images)"""
     sim_backend: Literal["auto", "gpu", "cpu"] = "auto"

@@ -211,11 +211,13 @@ def test_rgb_trains_in_env_workers_and_checkpoints_its_observations(rgb_run):
     assert ckpt["obs_shape"][0] > CAMERA * CAMERA * 3  # the image's bytes, then the state's
 
 
+EVALUATE_RGB = "--evaluate --checkpoint runs/rgb/final_ckpt.pt --env-id PushCube-v1 --sim-backend cpu".split()
+
+
 @pytest.mark.slow
 def test_evaluate_takes_the_observation_mode_from_the_checkpoint(rgb_run):
     cwd, _ = rgb_run
-    args = ["--evaluate", "--checkpoint", "runs/rgb/final_ckpt.pt", "--env-id", "PushCube-v1", "--sim-backend", "cpu"]
-    result = run_ppo(args + ["--num-eval-envs", "2", "--no-save-trajectory"], cwd, timeout=300)
+    result = run_ppo(EVALUATE_RGB + ["--num-eval-envs", "2", "--no-save-trajectory"], cwd, timeout=300)
     assert result.returncode == 0, result.describe()
     metrics = json.loads((cwd / "runs/rgb/final_ckpt.eval.json").read_text())
     assert metrics["num_episodes"] == 2 and not math.isnan(metrics["success_once"])
@@ -289,8 +291,7 @@ def test_a_task_entrys_norm_obs_yields_to_no_include_state():
 @pytest.mark.slow
 def test_rgb_evaluation_records_a_video_and_a_trajectory(rgb_run):
     cwd, _ = rgb_run
-    args = ["--evaluate", "--checkpoint", "runs/rgb/final_ckpt.pt", "--env-id", "PushCube-v1", "--sim-backend", "cpu"]
-    result = run_ppo(args + ["--num-eval-envs", "1", "--capture-video"], cwd, timeout=300)
+    result = run_ppo(EVALUATE_RGB + ["--num-eval-envs", "1", "--capture-video"], cwd, timeout=300)
     assert result.returncode == 0, result.describe()
     test_videos = cwd / "runs/rgb/test_videos"
     assert (test_videos / "trajectory.h5").is_file() and list(test_videos.glob("*.mp4")), result.describe()
