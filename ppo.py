@@ -215,7 +215,10 @@ class PixelEncoder(nn.Module):
 
     def __init__(self, parts: gym.spaces.Dict):
         super().__init__()
-        self.layout = [(k, space.shape, torch_dtype(space), space.dtype.itemsize) for k, space in parts.items()]
+        self.layout, start = {}, 0  # each part's bytes in PackedObservation's row, its shape and dtype
+        for k, space in parts.items():
+            size = int(np.prod(space.shape)) * space.dtype.itemsize
+            self.layout[k], start = (slice(start, start + size), space.shape, torch_dtype(space)), start + size
         height, width = next(space.shape[:2] for k, space in parts.items() if k != "state")
         channels = sum(space.shape[-1] for k, space in parts.items() if k != "state")
         self.cnn = nn.Sequential(
@@ -233,22 +236,17 @@ class PixelEncoder(nn.Module):
         self.state = nn.Linear(parts["state"].shape[0], 256) if "state" in parts.spaces else None
         self.out_features = 512 if self.state else 256
 
-    def unpack(self, x) -> dict[str, torch.Tensor]:
-        """PackedObservation's rows of bytes back into their parts: rgb, depth and state, each in its own dtype."""
-        parts, start = {}, 0
-        for name, shape, dtype, itemsize in self.layout:
-            size = int(np.prod(shape)) * itemsize
-            parts[name] = x[:, start : start + size].contiguous().view(dtype).view(-1, *shape)
-            start += size
-        return parts
+    def part(self, x, name: str) -> torch.Tensor:
+        """One part (rgb, depth or state) of PackedObservation's rows of bytes, in its own shape and dtype."""
+        where, shape, dtype = self.layout[name]
+        return x[:, where].contiguous().view(dtype).view(-1, *shape)
 
     def forward(self, x, obs_norm):
-        parts = self.unpack(x)
-        images = [parts["rgb"].float() / 255] if "rgb" in parts else []
-        images += [parts["depth"].float() / 1000] if "depth" in parts else []  # ManiSkill's depth is in millimetres
+        images = [self.part(x, "rgb").float() / 255] if "rgb" in self.layout else []
+        images += [self.part(x, "depth").float() / 1000] if "depth" in self.layout else []  # ManiSkill's: millimetres
         features = [self.cnn(torch.cat(images, -1).permute(0, 3, 1, 2))]
         if self.state is not None:
-            features.append(self.state(obs_norm(parts["state"])))
+            features.append(self.state(obs_norm(self.part(x, "state"))))
         return torch.cat(features, 1)
 
 
@@ -276,7 +274,7 @@ class Agent(nn.Module):
         return self.obs_norm(x) if self.encoder is None else self.encoder(x, self.obs_norm)
 
     def state_of(self, x) -> torch.Tensor:
-        return x if self.encoder is None else self.encoder.unpack(x)["state"]
+        return x if self.encoder is None else self.encoder.part(x, "state")
 
     def distribution(self, features) -> Normal:
         action_mean = self.actor_mean(features)
@@ -1136,7 +1134,7 @@ NO_CAMERA = "has no camera"
 class PackedObservation(gym.ObservationWrapper):
     """FlattenRGBDObservationWrapper's parts (rgb, depth, state) as one row of bytes per env, each part's raw bytes in
     turn: buffers, worker pipes and checkpoints hold pixel observations as they hold states, the images as uint8.
-    `packed_parts` tells the Agent how to unpack them (PixelEncoder.unpack)."""
+    `packed_parts` tells the Agent how to unpack them (PixelEncoder.part)."""
 
     def __init__(self, env):
         super().__init__(env)

@@ -67,10 +67,11 @@ def test_packed_observation_unpacks_to_the_same_parts():
     row = packed.observation(obs)
     assert row.dtype == torch.uint8 and row.shape == (3, packed.single_observation_space.shape[0])
     assert packed.single_observation_space.shape[0] == 5 * 4 + CAMERA * CAMERA * (6 + 2 * 2)
-    parts = ppo.PixelEncoder(packed.packed_parts).unpack(row)
-    assert list(parts) == ["state", "rgb", "depth"]
+    encoder = ppo.PixelEncoder(packed.packed_parts)
+    assert list(encoder.layout) == ["state", "rgb", "depth"]
     for k, v in obs.items():
-        assert parts[k].dtype == v.dtype and torch.equal(parts[k], v)
+        part = encoder.part(row, k)
+        assert part.dtype == v.dtype and torch.equal(part, v)
 
 
 def agent_for(parts, norm_obs=False):
