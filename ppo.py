@@ -221,15 +221,11 @@ class PixelEncoder(nn.Module):
             self.layout[k], start = (slice(start, start + size), space.shape, torch_dtype(space)), start + size
         height, width = next(space.shape[:2] for k, space in parts.items() if k != "state")
         channels = sum(space.shape[-1] for k, space in parts.items() if k != "state")
-        self.cnn = nn.Sequential(
-            nn.Conv2d(channels, 32, kernel_size=8, stride=4),
-            nn.ReLU(),
-            nn.Conv2d(32, 64, kernel_size=4, stride=2),
-            nn.ReLU(),
-            nn.Conv2d(64, 64, kernel_size=3, stride=1),
-            nn.ReLU(),
-            nn.Flatten(),
-        )
+        convs, depth = [], channels
+        for out, kernel, stride in ((32, 8, 4), (64, 4, 2), (64, 3, 1)):  # NatureCNN's three convolutions
+            convs += [nn.Conv2d(depth, out, kernel_size=kernel, stride=stride), nn.ReLU()]
+            depth = out
+        self.cnn = nn.Sequential(*convs, nn.Flatten())
         with torch.no_grad():
             flat = self.cnn(torch.zeros(1, channels, height, width)).shape[1]
         self.cnn.append(nn.Linear(flat, 256)).append(nn.ReLU())
@@ -1210,10 +1206,8 @@ class CPUEnvs:
     def __init__(self, env_fns):
         self.envs = [make() for make in env_fns]
         self.num_envs, self.obs_parts = len(self.envs), packed_parts(self.envs[0])
-        self.single_observation_space, self.single_action_space = (
-            self.envs[0].observation_space,
-            self.envs[0].action_space,
-        )
+        self.single_observation_space = self.envs[0].observation_space
+        self.single_action_space = self.envs[0].action_space
 
     def reset(self, seed: int):
         obs = [env.reset(seed=seed + j)[0] for j, env in enumerate(self.envs)]  # env j: seed + j
@@ -1461,6 +1455,7 @@ def env_worker(pipe, env_fns: list, torch_seed: int, norm_obs: bool):
     for signum in STOP_SIGNALS:  # a Ctrl-C, or Slurm's SIGTERM, reaches every process: the trainer stops the workers
         signal.signal(signum, signal.SIG_IGN)
     torch.set_num_threads(1)  # the other workers have the other cores
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # lavapipe's rasterizer too (CPU rendering), before any env is made
     torch.manual_seed(torch_seed)  # ManiSkill's unseeded auto-resets draw their initial states from torch's RNG
     torch.distributions.Distribution.set_default_validate_args(False)  # as in the trainer
     envs = None

@@ -6,6 +6,9 @@
 #       after TRAIN_S seconds (ppo.py finishes the iteration, saves last_ckpt.pt and exits 130)
 #   (c) evaluate: --evaluate --checkpoint of that last_ckpt.pt
 #   (d) resume: --resume of it for RESUME_S seconds, stopped by SIGINT again; checks it went on from the saved step
+#   (e) pixels: PushCube-v1 --obs-mode rgb on CPU simulation with the networks on the GPU, evaluating every iteration
+#       (the eval envs rebuild their scenes at each), for RGB_S seconds; the GPU's memory in use from the first
+#       evaluation to the end, sampled every 2 s (upstream issue #1157: it grew with each reconfiguration there)
 # and writes a summary (GPU and driver, Vulkan device, SPS, steps and minutes to eval success_once >= 0.9, each step's
 # exit code) to stdout and to gpu_check_summary.txt in $OUT/gpu_check if OUT is set, else in runs/gpu_check_<time>.
 # Before the runs it stops with the reason when SAPIEN finds no Vulkan device. Without SAPIEN's PhysX GPU library
@@ -25,16 +28,17 @@ PY=${PY:-python3}
 KIT=benchmarks/gpu_kit
 STANDIN=${GPU_CHECK_STANDIN:-}
 SMOKE_S=${SMOKE_S:-60}            # (a)
-TRAIN_S=${TRAIN_S:-180}           # (b)
+TRAIN_S=${TRAIN_S:-150}           # (b)
 EVAL_S=${EVAL_S:-60}              # (c): a cap; an evaluation of 8 envs takes seconds
 RESUME_S=${RESUME_S:-60}          # (d)
+RGB_S=${RGB_S:-90}                # (e)
 STOP_GRACE_S=${STOP_GRACE_S:-30}  # after a SIGINT: the iteration's rest (an evaluation too), its checkpoint, the close
-TOTAL_S=${TOTAL_S:-480}           # the four steps' worst case must fit in this (8 minutes)
+TOTAL_S=${TOTAL_S:-570}           # the five steps' worst case must fit in this (9.5 minutes)
 SIGINT_EXIT=130                   # ppo.py's exit status after a SIGINT stop (128 + SIGINT)
 PICK=(--env-id PickCube-v1 --num-envs 1024 --update-epochs 8 --num-minibatches 32 --total-timesteps 10_000_000)
 
 die() { echo "error: $*" >&2; exit 1; }
-worst=$((SMOKE_S + TRAIN_S + EVAL_S + RESUME_S + 4 * STOP_GRACE_S))
+worst=$((SMOKE_S + TRAIN_S + EVAL_S + RESUME_S + RGB_S + 5 * STOP_GRACE_S))
 [ "$worst" -le "$TOTAL_S" ] || die "the budgets add up to $worst s (STOP_GRACE_S after each), over TOTAL_S=$TOTAL_S"
 command -v timeout >/dev/null || die "timeout (coreutils) not found: it stops each run at its budget"
 "$PY" -c 'import torch' 2>/dev/null || die "'$PY' cannot import torch: the check needs the GPU machine's PyTorch"
@@ -219,16 +223,38 @@ else
   code[evaluate]=skipped code[resume]=skipped
 fi
 
+# (e): from the first evaluation (ppo.py's first iter line comes after it) on, the memory in use on GPU 0
+gpu_memory() { nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits -i 0 2>/dev/null || true; }
+: > "$report/rgb_gpu_memory.txt"
+if command -v nvidia-smi >/dev/null; then
+  (while sleep 2; do
+    grep -qs '^iter ' "$report/rgb.log" && echo "$SECONDS $(gpu_memory)" >> "$report/rgb_gpu_memory.txt"
+  done) &
+  sampler=$!
+fi
+ppo rgb "$RGB_S" --env-id PushCube-v1 --obs-mode rgb --sim-backend cpu --eval-freq 1 --exp-name "${stamp}_rgb"
+[ -z "${sampler:-}" ] || kill "$sampler" 2>/dev/null || true
+evaluations=$(grep -c '^iter ' "$report/rgb.log" || true)
+if [ -s "$report/rgb_gpu_memory.txt" ]; then
+  read -r _ first_mb < "$report/rgb_gpu_memory.txt"
+  read -r _ last_mb < <(tail -n 1 "$report/rgb_gpu_memory.txt")
+  say "      GPU memory in use: $first_mb MiB after the first evaluation, $last_mb MiB at the end, after" \
+    "$evaluations iterations, an evaluation before each (it rebuilds the eval envs' scenes): grew by $((last_mb - first_mb)) MiB"
+else
+  say "      GPU memory: not sampled ($(command -v nvidia-smi >/dev/null && echo "no iteration ended" || echo "no nvidia-smi"))"
+fi
+
 say "Training figures (benchmarks/summarize.py, eval success_once >= 0.9; before the resume):"
 sed 's/^/  /' "$report/summarize.txt" | tee -a "$summary"
 # the planned exit: SIGINT stops for the trainings, 0 for the evaluation (0 too if a training ends before its budget)
 ok=1
-for step in smoke train resume; do [[ "${code[$step]}" =~ ^(0|$SIGINT_EXIT)$ ]] || ok=0; done
+for step in smoke train resume rgb; do [[ "${code[$step]}" =~ ^(0|$SIGINT_EXIT)$ ]] || ok=0; done
 [ "${code[evaluate]}" = 0 ] && [ "${code[resume_from_saved_step]:-1}" = 0 ] || ok=0
-say "exit codes: smoke ${code[smoke]}, train ${code[train]}, evaluate ${code[evaluate]}, resume ${code[resume]}" \
-  "(planned: $SIGINT_EXIT or 0, $SIGINT_EXIT or 0, 0, $SIGINT_EXIT or 0); resume went on from the saved step:" \
+say "exit codes: smoke ${code[smoke]}, train ${code[train]}, evaluate ${code[evaluate]}, resume ${code[resume]}," \
+  "rgb ${code[rgb]} (planned: $SIGINT_EXIT or 0, $SIGINT_EXIT or 0, 0, $SIGINT_EXIT or 0, $SIGINT_EXIT or 0);" \
+  "resume went on from the saved step:" \
   "$([ "${code[resume_from_saved_step]:-1}" = 0 ] && echo yes || echo NO)"
-for dir in "runs/${stamp}_smoke" "$run"; do  # the curves and the evaluation, so that they come back with $OUT
+for dir in "runs/${stamp}_smoke" "$run" "runs/${stamp}_rgb"; do  # the curves and the evaluation, so that they come back with $OUT
   mkdir -p "$report/tb/${dir##*/}"
   cp "$dir"/events.out.tfevents.* "$dir"/*.eval.json "$report/tb/${dir##*/}/" 2>/dev/null || true
 done

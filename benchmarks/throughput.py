@@ -22,6 +22,7 @@ training SPS, and the ratios of rollout and training SPS to raw SPS of the same 
 
 import argparse
 import multiprocessing as mp
+import os
 import statistics
 import sys
 import time
@@ -114,6 +115,7 @@ def report(opts, args, rounds: list[dict]):
 def raw_worker(pipe, env_fns: list, seed: int):
     """Steps its envs with random actions, when told how many steps, and answers with the seconds it took."""
     torch.set_num_threads(1)
+    os.environ.setdefault("LP_NUM_THREADS", "1")  # as ppo.py's env_worker
     with torch.inference_mode():
         envs = [make() for make in env_fns]
         for i, env in enumerate(envs):
