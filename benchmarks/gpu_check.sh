@@ -228,7 +228,8 @@ gpu_memory() { nvidia-smi --query-gpu=memory.used --format=csv,noheader,nounits 
 : > "$report/rgb_gpu_memory.txt"
 if command -v nvidia-smi >/dev/null; then
   (while sleep 2; do
-    grep -qs '^iter ' "$report/rgb.log" && echo "$SECONDS $(gpu_memory)" >> "$report/rgb_gpu_memory.txt"
+    mib=$(gpu_memory)  # a number, or [N/A] where the driver does not say
+    grep -qs '^iter ' "$report/rgb.log" && [[ $mib =~ ^[0-9]+$ ]] && echo "$SECONDS $mib" >> "$report/rgb_gpu_memory.txt"
   done) &
   sampler=$!
 fi
