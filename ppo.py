@@ -116,7 +116,7 @@ class Args:
     gae_lambda: float = 0.9
     """the lambda of generalised advantage estimation"""
     num_minibatches: Optional[int] = None
-    """minibatches per epoch (default: 32 on GPU, 4 on CPU)"""
+    """minibatches per epoch (default: 32 on GPU, 4 on CPU; from pixels 8)"""
     update_epochs: Optional[int] = None
     """passes over the batch per update (default: 4 on GPU, 8 on CPU)"""
     norm_adv: bool = True
@@ -140,7 +140,8 @@ class Args:
     reward_scale: float = 1.0
     """multiply rewards by this before learning"""
     eval_freq: int = 25
-    """evaluate (and checkpoint) at iteration 1, then every eval_freq iterations, and after the last"""
+    """evaluate (and checkpoint) at iteration 1, then every eval_freq iterations, and after the last (from pixels on
+    CPU: 10)"""
     save_train_video_freq: Optional[int] = None
     """record training episodes every this many iterations; None: never"""
     finite_horizon_gae: bool = False
@@ -668,9 +669,11 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01, capture_video=False)
 # From pixels, over the task's entry and the preset: on GPU ppo_rgb.py's examples.sh (not run here); on CPU, where
-# lavapipe renders, 64 px cameras train 1.6x as fast as 128 (docs/design.md, "Pixels").
+# lavapipe renders, 64 px cameras train 1.6x as fast as 128, 8 minibatches learn faster per step than 4, and an
+# evaluation every 10 iterations comes every ~6 minutes (docs/design.md, "Pixels").
 PIXEL_DEFAULTS = dict(
-    gpu=dict(num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8), cpu=dict(camera_size=64)
+    gpu=dict(num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8),
+    cpu=dict(camera_size=64, num_minibatches=8, eval_freq=10),
 )
 # Per-task values over the backend's preset; a flag given wins. CPU: measured here (docs/design.md, "Results across
 # tasks on CPU"). GPU: upstream's examples.sh (PushCube-v1, PushT-v1's reward scale: its baselines.sh), not run here.

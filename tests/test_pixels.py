@@ -338,7 +338,7 @@ def test_a_killed_rgb_env_worker_stops_the_run_with_its_checkpoint(tmp_path):
     assert_no_survivors(stopped)
 
 
-def test_pixel_presets_are_ppo_rgbs_on_gpu_and_64_px_cameras_on_cpu(capsys):
+def test_pixel_presets_are_ppo_rgbs_on_gpu_and_the_measured_ones_on_cpu(capsys):
     args, _ = ppo.resolve_args(ppo.Args(env_id="PushCube-v1", obs_mode="rgb"), cuda_available=True)
     assert (args.num_envs, args.num_steps, args.num_minibatches, args.update_epochs) == (256, 20, 8, 8)  # not 2048
     assert args.camera_size is None  # the task's own
@@ -348,7 +348,12 @@ def test_pixel_presets_are_ppo_rgbs_on_gpu_and_64_px_cameras_on_cpu(capsys):
         .endswith("; from pixels: num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8")
     )
     args, _ = ppo.resolve_args(ppo.Args(env_id="PullCube-v1", obs_mode="rgb"), cuda_available=False)
-    assert args.camera_size == 64 and (args.num_steps, args.update_epochs) == (100, 8)
-    assert "camera_size=64" in capsys.readouterr().out.splitlines()[-1]
+    assert args.camera_size == 64 and (args.num_steps, args.num_minibatches, args.update_epochs) == (100, 8, 8)
+    assert args.eval_freq == 10
+    assert (
+        capsys.readouterr()
+        .out.splitlines()[-1]
+        .endswith("; from pixels: camera_size=64, num_minibatches=8, eval_freq=10")
+    )
     args, _ = ppo.resolve_args(ppo.Args(env_id="PullCube-v1"), cuda_available=False)
     assert args.camera_size is None
