@@ -669,8 +669,8 @@ def run_evaluation_only(args: Args, eval_envs, ckpt: dict, device):
 GPU_DEFAULTS = dict(num_envs=512, num_steps=50, num_minibatches=32, update_epochs=4, mean_l2_coef=0.0)
 CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_coef=0.01, capture_video=False)
 # From pixels, over the task's entry and the preset: on GPU ppo_rgb.py's examples.sh (not run here); on CPU, where
-# lavapipe renders, 64 px cameras train 1.6x as fast as 128, 8 minibatches learn faster per step than 4, and an
-# evaluation every 10 iterations comes every ~6 minutes (docs/design.md, "Pixels").
+# lavapipe renders, 64 px cameras train 1.6x as fast as 128, 8 minibatches learned sooner than 4 on seeds 1-2, and
+# an evaluation every 10 iterations comes every ~6 minutes (docs/design.md, "Pixels").
 PIXEL_DEFAULTS = dict(
     gpu=dict(num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8),
     cpu=dict(camera_size=64, num_minibatches=8, eval_freq=10),
