@@ -136,7 +136,7 @@ class Args:
     max_grad_norm: float = 0.5
     """the maximum norm of the gradients"""
     target_kl: Optional[float] = 0.1
-    """stop the update early once the approximate KL passes this; None: never"""
+    """stop the update early once the approximate KL passes this; None: never (from pixels on GPU: 0.2, ppo_rgb's)"""
     reward_scale: float = 1.0
     """multiply rewards by this before learning"""
     eval_freq: int = 25
@@ -672,7 +672,7 @@ CPU_DEFAULTS = dict(num_steps=100, num_minibatches=4, update_epochs=8, mean_l2_c
 # lavapipe renders, 64 px cameras train 1.6x as fast as 128, 8 minibatches learned sooner than 4 on seeds 1-2, and
 # an evaluation every 10 iterations comes every ~6 minutes (docs/design.md, "Pixels").
 PIXEL_DEFAULTS = dict(
-    gpu=dict(num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8),
+    gpu=dict(num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8, target_kl=0.2),
     cpu=dict(camera_size=64, num_minibatches=8, eval_freq=10),
 )
 # Per-task values over the backend's preset; a flag given wins. CPU: measured here (docs/design.md, "Results across
@@ -736,12 +736,13 @@ def parse_command_line(argv: list[str]) -> tuple[Args, str, Optional[dict]]:
 
 
 def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optional[dict] = None) -> tuple[Args, str]:
-    """Each field takes the first value, other than None, of: the command line (a flag in `given`, or a value other
-    than the default), the checkpoint's args on --resume, from pixels PIXEL_DEFAULTS, the task's entry in
-    TASK_SETTINGS, the backend's preset, the dataclass default. Then the sizes are derived and bad values refused,
-    before any env exists."""
+    """Each field takes the first value of: the command line (a flag in `given`, or a value other than the default;
+    None only where it is not the default, as --target-kl None), the checkpoint's args on --resume, from pixels
+    PIXEL_DEFAULTS, the task's entry in TASK_SETTINGS, the backend's preset, the dataclass default. Then the sizes are
+    derived and bad values refused, before any env exists."""
     defaults = {f.name: f.default for f in fields(Args) if f.name not in COMPUTED_ARGS}
     flags = {k: getattr(cli, k) for k, default in defaults.items() if k in given or getattr(cli, k) != default}
+    flags = {k: v for k, v in flags.items() if v is not None or defaults[k] is not None}
     saved = {}
     if cli.resume:  # every field of the checkpoint's args (one it predates: the default that run trained with)
         if cli.checkpoint or cli.evaluate:
@@ -751,7 +752,8 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
                 f"checkpoint {cli.resume} holds no training state to resume (a bare state_dict?); start a new run from "
                 f"it with --checkpoint {cli.resume}"
             )
-        saved = defaults | {"mean_l2_coef": 0.0} | ckpt["args"]  # runs checkpointed before the pull trained without it
+        # runs checkpointed before the pull trained without it; a None in the checkpoint (--target-kl None) stands
+        saved = {k: v for k, v in defaults.items() if v is not None} | {"mean_l2_coef": 0.0} | ckpt["args"]
         saved = {k: v for k, v in saved.items() if k in defaults}
     elif cli.evaluate and ckpt is not None:  # the policy sees what it was trained on
         saved = {k: ckpt.get("args", {}).get(k, defaults[k]) for k in OBSERVATION_ARGS}
@@ -778,7 +780,7 @@ def resolve_args(cli: Args, cuda_available: bool, given=frozenset(), ckpt: Optio
     task = TASK_SETTINGS.get(first["env_id"], {}).get(backend, {})
     pixels = PIXEL_DEFAULTS[backend] if first["obs_mode"] != "state" else {}  # over the task's state-tuned entry
     layers = dict(flag=flags, checkpoint=saved, pixels=pixels, task=task, preset=preset, default=defaults)
-    source = {k: next((name for name, got in layers.items() if got.get(k) is not None), "default") for k in defaults}
+    source = {k: next(name for name, got in layers.items() if k in got) for k in defaults}
     args = Args(**{k: layers[source[k]][k] for k in defaults})
     if args.obs_mode != "state" and not args.include_state and source["norm_obs"] != "flag":
         args.norm_obs = False  # a task entry's normalisation is the state's, and there is none

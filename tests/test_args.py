@@ -54,6 +54,12 @@ def test_a_flag_beats_the_tasks_value_which_beats_the_preset_which_beats_the_def
     assert (args.num_steps, args.gamma) == (20, 0.8), "the CPU entry stays off GPU simulation"
 
 
+def test_a_flag_of_none_wins_where_none_is_not_the_default():
+    args, _, _ = ppo.parse_command_line(["--control-mode", "None", "--target-kl", "None", "--num-steps", "None"])
+    assert (args.control_mode, args.target_kl) == (None, None), "the task's own controller; no KL stop"
+    assert args.num_steps == 100, "None is num_steps' default: the preset's value"
+
+
 # ------------------------------------------------------------------------------------------------------ on --resume
 def checkpoint_of(**args) -> dict:
     """A checkpoint of a run that trained 400 of its 1,000 steps with these args (the rest Args' defaults)."""
@@ -93,6 +99,13 @@ def test_resume_overrides_with_every_flag_given_even_at_its_default_value(capsys
     out = capsys.readouterr().out
     assert "simulation preset" not in out, "every value came from the checkpoint or a flag"
     assert "and from the command line seed=1, total_timesteps=10000000, anneal_lr=False" in out
+
+
+def test_resume_keeps_a_none_the_run_trained_with():
+    ckpt = checkpoint_of(target_kl=None, control_mode=None)
+    cli = ppo.Args(resume="runs/x/final_ckpt.pt")
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"resume"}), ckpt=ckpt)
+    assert (args.target_kl, args.control_mode) == (None, None)
 
 
 def test_resuming_a_checkpoint_from_before_the_mean_l2_penalty_keeps_it_off():

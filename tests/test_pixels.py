@@ -345,7 +345,7 @@ def test_pixel_presets_are_ppo_rgbs_on_gpu_and_the_measured_ones_on_cpu(capsys):
     assert (
         capsys.readouterr()
         .out.splitlines()[-1]
-        .endswith("; from pixels: num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8")
+        .endswith("; from pixels: num_envs=256, num_steps=20, num_minibatches=8, update_epochs=8, target_kl=0.2")
     )
     args, _ = ppo.resolve_args(ppo.Args(env_id="PullCube-v1", obs_mode="rgb"), cuda_available=False)
     assert args.camera_size == 64 and (args.num_steps, args.num_minibatches, args.update_epochs) == (100, 8, 8)
@@ -357,3 +357,10 @@ def test_pixel_presets_are_ppo_rgbs_on_gpu_and_the_measured_ones_on_cpu(capsys):
     )
     args, _ = ppo.resolve_args(ppo.Args(env_id="PullCube-v1"), cuda_available=False)
     assert args.camera_size is None
+
+
+def test_evaluate_keeps_a_checkpoints_camera_size_of_none_the_tasks_own():
+    ckpt = dict(args=dict(obs_mode="rgb", include_state=True, camera_size=None))  # trained on GPU, at 128 px
+    cli = ppo.Args(evaluate=True, checkpoint="x.pt")
+    args, _ = ppo.resolve_args(cli, cuda_available=False, given=frozenset({"evaluate", "checkpoint"}), ckpt=ckpt)
+    assert args.obs_mode == "rgb" and args.camera_size is None, "not the CPU preset's 64: the policy's input size"
