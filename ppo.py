@@ -1272,7 +1272,7 @@ class EnvWorkerPool:
         per_worker = len(env_fns) // len(torch_seeds)
         self.groups = [slice(w * per_worker, (w + 1) * per_worker) for w in range(len(torch_seeds))]
         self.num_envs, self.timeout, self.name, self.failed = len(env_fns), timeout, name, False
-        self.pipes, self.processes = [], []
+        self.pipes, self.processes, self.senders = [], [], []
         for group, seed in zip(self.groups, torch_seeds, strict=True):
             pipe, child_pipe = context.Pipe()
             process = context.Process(target=env_worker, args=(child_pipe, env_fns[group], seed, norm_obs), daemon=True)
@@ -1336,6 +1336,7 @@ class EnvWorkerPool:
                 lost.append(worker)
 
         threads = [threading.Thread(target=deliver, args=sent, daemon=True) for sent in enumerate(messages)]
+        self.senders = threads
         for thread in threads:
             thread.start()
         deadline = time.monotonic() + self.timeout
@@ -1381,6 +1382,8 @@ class EnvWorkerPool:
             if process.is_alive():
                 process.kill()  # SIGKILL: a stopped or hung worker ignores SIGTERM
                 process.join()
+        for thread in self.senders:  # a send cut short by the kill ends now; closing its pipe first would break it
+            thread.join(self.timeout)
         for pipe in self.pipes:
             pipe.close()
         self.pipes, self.processes = [], []
